@@ -1,0 +1,140 @@
+"""The `opengaff` command: one subcommand per stage module, all with the same scene/params options.
+
+Every stage is `opengaff STAGE SCENE [--profile P] [--params params.yaml] [--root .]`. A user mistake (bad
+parameter, missing or malformed input) prints one line and exits non-zero (2 for usage and parameter errors,
+1 for bad input data); only a bug gives a traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Callable, TypeVar
+
+import typer
+
+from pipeline.errors import OpenGaffError
+from pipeline.params import BaseParams, ParamsFile, resolve_device
+from pipeline.paths import ScenePaths
+
+T = TypeVar("T")
+
+# stage modules in graph order; each defines NAME, NAMESPACES, OUTPUT_STORES and run(ctx)
+STAGE_MODULES = ("synth", "import_scene", "segment", "embed", "pca", "codebook", "stage1", "stage2", "query",
+                 "metrics")
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a stage is given: where things are, and the parameters it may read (and nothing else)."""
+
+    name: str
+    paths: ScenePaths
+    params: ParamsFile
+    profile: str
+    base: BaseParams
+    namespaces: tuple[str, ...]
+
+    def get(self, namespace: str, cls: type[T]) -> T:
+        if namespace not in self.namespaces:  # a stage reading a key dvc.yaml does not declare is a bug
+            raise RuntimeError(f"stage {self.name} reads undeclared namespace {namespace}")
+        return self.params.get(namespace, self.profile, cls)
+
+    @property
+    def device(self):
+        return resolve_device(self.base.device)
+
+    def resolved(self, **configs: Any) -> dict:
+        """The resolved parameters recorded in the stage's output store."""
+        from pipeline.params import to_dict
+
+        return {"base": to_dict(self.base), **{k: to_dict(v) for k, v in configs.items()}}
+
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                  help="OpenGaFF: open-vocabulary Gaussian Feature Field pipeline (one command per stage).")
+
+SceneArg = Annotated[str, typer.Argument(help="Scene name (a folder under data/scenes and a key of params.yaml scenes:)")]
+ProfileOpt = Annotated[str | None, typer.Option("--profile", help="Settings profile (default: the scene's entry in params.yaml scenes:)")]
+ParamsOpt = Annotated[Path, typer.Option("--params", help="Parameters file")]
+RootOpt = Annotated[Path, typer.Option("--root", help="Project root holding data/")]
+
+
+def make_context(name: str, namespaces: tuple[str, ...], scene: str, profile: str | None, params: Path,
+                 root: Path) -> StageContext:
+    pf = ParamsFile.load(params)
+    prof = profile or pf.profile_of(scene)
+    base = pf.base(prof)
+    for ns in namespaces:  # reject unknown keys / wrong types of every namespace before any work starts
+        pf.section(ns, prof)
+    return StageContext(name, ScenePaths(root.resolve(), scene), pf, prof, base, namespaces)
+
+
+def _register(modname: str) -> None:
+    mod = importlib.import_module(f"stages.{modname}")
+    run: Callable[[StageContext], None] = mod.run
+
+    def command(scene: SceneArg, profile: ProfileOpt = None, params: ParamsOpt = Path("params.yaml"),
+                root: RootOpt = Path(".")) -> None:
+        ctx = make_context(mod.NAME, tuple(mod.NAMESPACES), scene, profile, params, root)
+        run(ctx)
+
+    command.__doc__ = (mod.__doc__ or "").strip().split("\n\n")[0]
+    app.command(mod.NAME, help=command.__doc__)(command)
+
+
+def _register_all() -> None:
+    for m in STAGE_MODULES:
+        try:
+            importlib.import_module(f"stages.{m}")
+        except ModuleNotFoundError as e:  # a stage whose issue has not landed yet: no placeholder command
+            if e.name == f"stages.{m}":
+                continue
+            raise
+        _register(m)
+    try:
+        ask = importlib.import_module("stages.ask")
+        app.command("ask")(ask.command)
+    except ModuleNotFoundError as e:
+        if e.name != "stages.ask":
+            raise
+
+
+_register_all()
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: turns user mistakes into one line and an exit code, never a traceback."""
+    from typer import _click as click
+    from typer.main import get_command
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # weights are never downloaded at run time
+    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    cmd = get_command(app)
+    try:
+        rv = cmd.main(args=argv, prog_name="opengaff", standalone_mode=False)
+    except click.exceptions.UsageError as e:
+        where = f" {e.ctx.command.name}" if e.ctx is not None and e.ctx.command is not None and e.ctx.command.name != "opengaff" else ""
+        print(f"opengaff{where}: error: {e.format_message().strip().splitlines()[0]}", file=sys.stderr)
+        sys.exit(2)
+    except click.exceptions.ClickException as e:
+        print(f"opengaff: error: {e.format_message().strip().splitlines()[0]}", file=sys.stderr)
+        sys.exit(e.exit_code or 1)
+    except click.exceptions.Abort:
+        print("opengaff: aborted", file=sys.stderr)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        print("opengaff: interrupted", file=sys.stderr)
+        sys.exit(130)
+    except OpenGaffError as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"opengaff: error: {msg}", file=sys.stderr)
+        sys.exit(e.exit_code)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+if __name__ == "__main__":
+    main()

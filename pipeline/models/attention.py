@@ -1,0 +1,192 @@
+"""Codebook attention (paper §3.3): retrieve a 512-D language feature from a d-D rendered LD feature.
+
+    A = softmax(Q(m) K(S)^T / sqrt(d_h))  [P, Nc],    L_hat = A V(S)  [P, D],    V(S) = S / |S| (row-normalised)
+
+S is the learnable structured codebook (k-means centroids of the CLIP features, or seeded random unit rows for the
+"w/o structured codebook" ablation). `MLPDecoder` is the "w/o attention" ablation with the same forward signature.
+
+`FoldedAttention` is the inference form used by queries: Q and K are linear, so Q(m) K(S)^T = m (W_q^T K(S)^T) +
+b_q K(S)^T collapses into ONE [d, Nc] matrix and an [Nc] bias, and any text score of the (normalised) language
+feature follows from the attention weights alone:
+
+    L_hat . t = A (V t)            (V t is [Nc, T], computed once per query set)
+    |L_hat|^2 = A G A^T,  G = V V^T  ([Nc, Nc])
+
+so relevancy never materialises a 512-D map. `CodebookAttention.forward` is the direct (reference) path.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+DecoderKind = Literal["attention", "mlp"]
+
+
+def random_codebook(n_codes: int, dim: int, seed: int) -> np.ndarray:
+    """Seeded unit-Gaussian rows [n_codes, dim] float32: the random codebook of the ablation (same size as S)."""
+    g = torch.Generator().manual_seed(int(seed))
+    s = torch.randn(n_codes, dim, generator=g, dtype=torch.float64)                # [Nc, D]
+    return F.normalize(s, dim=-1).to(torch.float32).numpy()
+
+
+def _init_linear(lin: nn.Linear, g: torch.Generator) -> None:
+    """torch's default Linear init (U(+-1/sqrt(fan_in)) for weight and bias) but from an explicit generator."""
+    bound = 1.0 / math.sqrt(lin.in_features)
+    with torch.no_grad():
+        lin.weight.uniform_(-bound, bound, generator=g)
+        lin.bias.uniform_(-bound, bound, generator=g)
+
+
+def attention_entropy(attn: Tensor, eps: float = 1e-12) -> Tensor:
+    """Mean over queries of -sum_j A_ij log A_ij (paper's L_entropy). attn [..., Nc] -> scalar.
+
+    log is taken of A clamped to eps so exact zeros (fp underflow of the softmax) give 0, not NaN.
+    """
+    a = attn.reshape(-1, attn.shape[-1])                                          # [P, Nc]
+    return -(a * a.clamp_min(eps).log()).sum(dim=-1).mean()
+
+
+class CodebookAttention(nn.Module):
+    """L_hat = softmax(Q(m) K(S)^T / sqrt(d_h)) V(S). forward(m [..., d]) -> (L_hat [..., D], A [..., Nc])."""
+
+    kind: DecoderKind = "attention"
+
+    def __init__(self, d: int, D: int, n_codes: int, d_h: int = 128, codebook_init: np.ndarray | None = None,
+                 seed: int = 0):
+        super().__init__()
+        self.d, self.D, self.n_codes, self.d_h = int(d), int(D), int(n_codes), int(d_h)
+        if codebook_init is None:
+            codebook_init = random_codebook(n_codes, D, seed)
+        init = np.asarray(codebook_init, dtype=np.float32)
+        if init.shape != (n_codes, D):
+            raise ValueError(f"codebook_init must be [{n_codes}, {D}], got {init.shape}")
+        self.codebook = nn.Parameter(torch.from_numpy(init.copy()))               # S [Nc, D]
+        self.q = nn.Linear(d, d_h)
+        self.k = nn.Linear(D, d_h)
+        g = torch.Generator().manual_seed(int(seed) + 1)
+        _init_linear(self.q, g)
+        _init_linear(self.k, g)
+
+    def values(self) -> Tensor:
+        """V(S): row-normalised codebook [Nc, D] (unit rows, so |L_hat| <= 1)."""
+        return F.normalize(self.codebook, dim=-1)
+
+    def attention(self, m: Tensor) -> Tensor:
+        """A [..., Nc] for queries m [..., d]."""
+        keys = self.k(self.codebook)                                              # [Nc, d_h]
+        logits = self.q(m) @ keys.T / math.sqrt(self.d_h)                         # [..., Nc]
+        return torch.softmax(logits, dim=-1)
+
+    def forward(self, m: Tensor) -> tuple[Tensor, Tensor]:
+        a = self.attention(m)                                                     # [..., Nc]
+        return a @ self.values(), a                                               # [..., D], [..., Nc]
+
+
+class MLPDecoder(nn.Module):
+    """3-layer MLP d -> hidden -> hidden -> D ("w/o attention" ablation). forward(m) -> (L_hat [..., D], None)."""
+
+    kind: DecoderKind = "mlp"
+
+    def __init__(self, d: int, D: int, hidden: int = 256, seed: int = 0):
+        super().__init__()
+        self.d, self.D, self.hidden = int(d), int(D), int(hidden)
+        self.l1, self.l2, self.l3 = nn.Linear(d, hidden), nn.Linear(hidden, hidden), nn.Linear(hidden, D)
+        g = torch.Generator().manual_seed(int(seed) + 1)
+        for lin in (self.l1, self.l2, self.l3):
+            _init_linear(lin, g)
+
+    def forward(self, m: Tensor) -> tuple[Tensor, None]:
+        h = F.relu(self.l1(m))                                                    # [..., hidden]
+        h = F.relu(self.l2(h))                                                    # [..., hidden]
+        return self.l3(h), None                                                   # [..., D]
+
+
+Decoder = CodebookAttention | MLPDecoder
+
+
+@dataclass(frozen=True)
+class DecoderState:
+    """A trained decoder as plain arrays (what stage 2 stores and the query stage rebuilds from).
+
+    `arrays` is the module's state_dict as float32 numpy: attention: codebook [Nc, D], q.weight [d_h, d], q.bias
+    [d_h], k.weight [d_h, D], k.bias [d_h]; mlp: l{1,2,3}.{weight,bias}.
+    """
+
+    kind: DecoderKind
+    d: int
+    D: int
+    n_codes: int          # codebook size (attention); 0 for mlp
+    d_h: int              # attention hidden dim; 0 for mlp
+    hidden: int           # mlp hidden width; 0 for attention
+    arrays: dict[str, np.ndarray]
+
+    @staticmethod
+    def from_module(module: Decoder) -> "DecoderState":
+        arrays = {k: v.detach().to("cpu", torch.float32).numpy().copy() for k, v in module.state_dict().items()}
+        if isinstance(module, CodebookAttention):
+            return DecoderState("attention", module.d, module.D, module.n_codes, module.d_h, 0, arrays)
+        return DecoderState("mlp", module.d, module.D, 0, 0, module.hidden, arrays)
+
+    def to_module(self, device: str | torch.device = "cpu") -> Decoder:
+        mod: Decoder
+        if self.kind == "attention":
+            mod = CodebookAttention(self.d, self.D, self.n_codes, self.d_h, codebook_init=self.arrays["codebook"])
+        elif self.kind == "mlp":
+            mod = MLPDecoder(self.d, self.D, self.hidden)
+        else:
+            raise ValueError(f"unknown decoder kind {self.kind!r}")
+        mod.load_state_dict({k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in self.arrays.items()})
+        return mod.to(device).eval()
+
+
+class FoldedAttention:
+    """Inference form of a trained CodebookAttention (no grad): logits = m @ w + b with w = W_q^T K(S)^T / sqrt(d_h).
+
+    dtype: float16 on CUDA by default (the fast path), float32 elsewhere. All methods take m [..., d] and keep the
+    leading shape.
+    """
+
+    def __init__(self, module: CodebookAttention, dtype: torch.dtype | None = None):
+        p = module.codebook
+        if dtype is None:
+            dtype = torch.float16 if p.device.type == "cuda" else torch.float32
+        self.dtype, self.device = dtype, p.device
+        with torch.no_grad():
+            keys = module.k(module.codebook).double() / math.sqrt(module.d_h)      # [Nc, d_h]
+            w = module.q.weight.double().T @ keys.T                                 # [d, Nc]
+            b = module.q.bias.double() @ keys.T                                     # [Nc]
+            v = F.normalize(module.codebook.double(), dim=-1)                       # [Nc, D]
+            self.w, self.b = w.to(dtype), b.to(dtype)
+            self.values = v.to(dtype)                                               # [Nc, D]
+            self.gram = (v @ v.T).to(dtype)                                         # [Nc, Nc]
+        self.n_codes, self.D = v.shape
+
+    def weights(self, m: Tensor) -> Tensor:
+        """A [..., Nc]."""
+        logits = torch.addmm(self.b, m.reshape(-1, m.shape[-1]).to(self.dtype), self.w)   # [P, Nc]
+        return torch.softmax(logits, dim=-1).reshape(*m.shape[:-1], self.n_codes)
+
+    def features(self, m: Tensor, normalize: bool = True) -> Tensor:
+        """L_hat [..., D] (unit rows if normalize). Materialises the D-dim map: use `scores` for relevancy."""
+        f = self.weights(m) @ self.values                                           # [..., D]
+        return F.normalize(f, dim=-1) if normalize else f
+
+    def text_table(self, text: Tensor) -> Tensor:
+        """V t^T [Nc, T] for unit text embeddings text [T, D] (computed once per query set)."""
+        return (self.values.double() @ text.to(self.device, torch.float64).T).to(self.dtype)
+
+    def scores(self, m: Tensor, table: Tensor, normalize: bool = True) -> Tensor:
+        """Dot products of the (unit, if normalize) language feature with each text: [..., T], from A alone."""
+        a = self.weights(m)                                                         # [..., Nc]
+        s = a @ table                                                               # [..., T]
+        if normalize:
+            n2 = ((a @ self.gram) * a).sum(dim=-1, keepdim=True)                    # [..., 1] = |L_hat|^2
+            s = s * torch.rsqrt(n2.float().clamp_min(1e-24)).to(s.dtype)
+        return s

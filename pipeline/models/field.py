@@ -1,0 +1,117 @@
+"""The Gaussian Feature Field m_i = F(phi(mu_i), c_i) (paper eq. 1): semantics as a function of geometry + colour.
+
+Design notes (why, not what):
+- Means are normalised into the scene's bounding box before the Fourier encoding, so the encoding's frequencies
+  mean the same thing in every scene (NeRF encodes points in [-1, 1]). The box is a *robust* one (1st..99th
+  percentile per axis, padded by 5% of its size) set from the Gaussians when the joint phase starts, so a few
+  floaters far away do not squeeze the scene into a corner of the encoding; points outside are clamped to the
+  box. The box is a buffer, so it travels in the state dict and a reloaded field encodes exactly as in training.
+- Inputs (means and the SH-DC colour) are detached: the field must not drag geometry/appearance around through
+  the high-frequency encoding (that would make positions chase semantics). Geometry still receives L_LD
+  gradients through the semantic rasterization, where the Gaussians' shapes decide which pixels they cover.
+- One trunk predicts every level's d channels (one output of L*d, level-major). A training step renders one
+  level, so `forward(level=l)` evaluates only that level's rows of the last layer (same numbers as slicing the
+  full output, less work).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pipeline.errors import InputError
+from pipeline.models.gaussians import sh_dc_to_rgb
+
+
+class FourierEncoding(nn.Module):
+    """NeRF positional encoding of x in [-1,1]^3: [x, sin(pi 2^k x) for k<n, cos(pi 2^k x) for k<n].
+
+    Output layout: [x (3), sin (n*3, frequency-major), cos (n*3)] -> 3 * (1 + 2n) channels.
+    """
+
+    def __init__(self, n_freqs: int = 10):
+        super().__init__()
+        self.n_freqs = int(n_freqs)
+        self.register_buffer("freq_bands", math.pi * 2.0 ** torch.arange(self.n_freqs, dtype=torch.float32))
+
+    @property
+    def out_dim(self) -> int:
+        return 3 * (1 + 2 * self.n_freqs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        xb = x[:, None, :] * self.freq_bands[None, :, None]  # [N, F, 3]
+        return torch.cat([x, torch.sin(xb).flatten(1), torch.cos(xb).flatten(1)], dim=1)  # [N, 3(1+2F)]
+
+
+class GaussianFeatureField(nn.Module):
+    """MLP decoder F: [phi(norm(mu)), rgb] -> L levels x d LD channels; `layers` Linear layers, ReLU between."""
+
+    def __init__(self, n_freqs: int = 10, width: int = 128, layers: int = 3, n_levels: int = 3, dim: int = 16):
+        super().__init__()
+        if layers < 2:
+            raise ValueError("GaussianFeatureField needs at least 2 layers")
+        self.pe = FourierEncoding(n_freqs)
+        self.n_levels, self.dim = int(n_levels), int(dim)
+        sizes = [self.pe.out_dim + 3] + [width] * (layers - 1) + [self.n_levels * self.dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.register_buffer("bbox_min", -torch.ones(3))
+        self.register_buffer("bbox_max", torch.ones(3))
+        self.register_buffer("out_shape", torch.tensor([self.n_levels, self.dim], dtype=torch.int64))
+
+    @torch.no_grad()
+    def set_bounds(self, means: torch.Tensor, q: float = 0.01, pad: float = 0.05) -> None:
+        """Robust box: per-axis q / 1-q quantiles of the means, padded by `pad` of its extent (sort-based, so it
+        works for any N, unlike torch.quantile)."""
+        srt = torch.sort(means.detach().float(), dim=0).values  # [N, 3]
+        n = len(srt)
+        lo = srt[int(math.floor(q * (n - 1)))]
+        hi = srt[int(math.ceil((1.0 - q) * (n - 1)))]
+        ext = (hi - lo).clamp_min(1e-6)
+        self.bbox_min.copy_(lo - pad * ext)
+        self.bbox_max.copy_(hi + pad * ext)
+
+    def normalise(self, means: torch.Tensor) -> torch.Tensor:
+        """World means -> [-1, 1]^3 inside the robust box (clamped outside)."""
+        x = 2.0 * (means - self.bbox_min) / (self.bbox_max - self.bbox_min) - 1.0
+        return x.clamp(-1.0, 1.0)  # [N, 3]
+
+    def forward(self, means: torch.Tensor, sh0: torch.Tensor, level: int | None = None) -> torch.Tensor:
+        """m_i for every Gaussian: [N, L, d], or [N, d] for one `level` (index into the configured levels)."""
+        n = means.shape[0]
+        rgb = sh_dc_to_rgb(sh0.detach().reshape(n, 3)).clamp(0.0, 1.0)  # [N, 3] rendered DC colour
+        h = torch.cat([self.pe(self.normalise(means.detach())), rgb], dim=1)  # [N, 3(1+2F)+3]
+        for lin in self.layers[:-1]:
+            h = F.relu(lin(h))  # [N, W]
+        last = self.layers[-1]
+        if level is None:
+            return last(h).view(n, self.n_levels, self.dim)  # [N, L, d]
+        rows = slice(level * self.dim, (level + 1) * self.dim)
+        return F.linear(h, last.weight[rows], last.bias[rows])  # [N, d]
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """The state dict as numpy arrays (no pickles): what stage 1 stores."""
+        return {k: v.detach().cpu().numpy().copy() for k, v in self.state_dict().items()}
+
+    @classmethod
+    def from_arrays(cls, state: Mapping[str, np.ndarray], device: torch.device | str = "cpu",
+                    source: str = "field_state") -> "GaussianFeatureField":
+        """Rebuild a field from `state_arrays()`; the architecture is read back from the array shapes."""
+        try:
+            n_freqs = int(np.asarray(state["pe.freq_bands"]).shape[0])
+            n_levels, dim = (int(v) for v in np.asarray(state["out_shape"]))
+            n_layers = len([k for k in state if k.startswith("layers.") and k.endswith(".weight")])
+            width = int(np.asarray(state["layers.0.weight"]).shape[0])
+        except KeyError as e:
+            raise InputError(f"{source}: missing field array {e.args[0]!r}") from None
+        field = cls(n_freqs=n_freqs, width=width, layers=n_layers, n_levels=n_levels, dim=dim)
+        try:
+            field.load_state_dict({k: torch.as_tensor(np.asarray(v)) for k, v in state.items()})
+        except RuntimeError as e:
+            raise InputError(f"{source}: field arrays do not match the architecture ({str(e).splitlines()[0]})") \
+                from None
+        return field.to(device)

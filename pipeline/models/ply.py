@@ -1,0 +1,144 @@
+"""PLY files: the standard 3DGS splat layout (what SuperSplat, antimatter15, gsplat's viewer ... open) and plain
+coloured point clouds (for predicted-label exports). Binary little endian, one `vertex` element, scalar
+properties only. Files are written to a temporary sibling and renamed into place.
+
+3DGS splat layout (INRIA `save_ply`): x y z nx ny nz f_dc_0..2 f_rest_0..(3(K-1)-1) opacity scale_0..2 rot_0..3
+  f_rest is channel-major: all K-1 coefficients of R, then G, then B (shN [N,K-1,3] transposed to [N,3,K-1]);
+  opacity is the logit, scales are log, rot is wxyz (unnormalised, as trained).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
+              "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1", "int16": "<i2", "uint16": "<u2",
+              "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8"}
+_NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+              "f4": "float", "f8": "double"}
+
+
+def write_ply(path: str | Path, props: dict[str, np.ndarray]) -> None:
+    """Write one vertex element whose properties are the given 1-D arrays (in dict order, dtype kept)."""
+    path = Path(path)
+    names = list(props)
+    n = len(next(iter(props.values()))) if props else 0
+    codes = []
+    for k in names:
+        a = np.asarray(props[k])
+        if a.ndim != 1 or len(a) != n:
+            raise ValueError(f"PLY property {k!r} must be 1-D with {n} rows, got shape {a.shape}")
+        code = f"{a.dtype.kind}{a.dtype.itemsize}"
+        if code not in _NP_TO_PLY:
+            raise ValueError(f"PLY property {k!r}: dtype {a.dtype} has no PLY type")
+        codes.append(code)
+    rec = np.empty(n, dtype=[(k, "<" + c) for k, c in zip(names, codes)])
+    for k in names:
+        rec[k] = props[k]
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property {_NP_TO_PLY[c]} {k}" for k, c in zip(names, codes)]
+    header.append("end_header")
+    tmp = path.with_name(path.name + ".tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(tmp, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(rec.tobytes())
+    os.replace(tmp, path)
+
+
+def read_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a binary-little-endian PLY with one vertex element of scalar properties -> {name: array [N]}."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise InputError(f"{path}: not a PLY file")
+        n, fields, fmt = None, [], None
+        while True:
+            line = f.readline()
+            if not line:
+                raise InputError(f"{path}: PLY header has no end_header")
+            tok = line.decode("ascii", "replace").split()
+            if not tok or tok[0] in ("comment", "obj_info"):
+                continue
+            if tok[0] == "format":
+                fmt = tok[1]
+            elif tok[0] == "element":
+                if n is not None or tok[1] != "vertex":
+                    raise InputError(f"{path}: only a single 'vertex' element is supported")
+                n = int(tok[2])
+            elif tok[0] == "property":
+                if tok[1] == "list" or tok[1] not in _PLY_TYPES:
+                    raise InputError(f"{path}: unsupported PLY property {' '.join(tok[1:])}")
+                fields.append((tok[2], _PLY_TYPES[tok[1]]))
+            elif tok[0] == "end_header":
+                break
+        if fmt != "binary_little_endian":
+            raise InputError(f"{path}: PLY format {fmt!r} unsupported (binary_little_endian only)")
+        rec = np.frombuffer(f.read(), dtype=np.dtype(fields), count=n or 0)
+    return {k: rec[k].copy() for k, _ in fields}
+
+
+def write_gaussian_ply(path: str | Path, means: np.ndarray, quats: np.ndarray, scales: np.ndarray,
+                       opacities: np.ndarray, sh0: np.ndarray, shN: np.ndarray) -> None:
+    """Export raw (stored) Gaussian parameters as a standard 3DGS PLY (see module docstring for the layout)."""
+    n = len(means)
+    f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+    props: dict[str, np.ndarray] = {}
+    for i, c in enumerate("xyz"):
+        props[c] = f32(means[:, i])
+    for c in ("nx", "ny", "nz"):
+        props[c] = np.zeros(n, np.float32)
+    dc = f32(sh0).reshape(n, 3)
+    for i in range(3):
+        props[f"f_dc_{i}"] = dc[:, i]
+    rest = f32(shN).reshape(n, -1, 3).transpose(0, 2, 1).reshape(n, -1)  # [N, 3(K-1)] channel-major
+    for i in range(rest.shape[1]):
+        props[f"f_rest_{i}"] = rest[:, i]
+    props["opacity"] = f32(opacities).reshape(n)
+    for i in range(3):
+        props[f"scale_{i}"] = f32(scales[:, i])
+    for i in range(4):
+        props[f"rot_{i}"] = f32(quats[:, i])
+    write_ply(path, props)
+
+
+def read_gaussian_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a 3DGS PLY back into raw arrays {means, quats, scales, opacities, sh0 [N,1,3], shN [N,K-1,3]}."""
+    p = read_ply(path)
+    try:
+        n = len(p["x"])
+        n_rest = len([k for k in p if k.startswith("f_rest_")])
+        rest = np.stack([p[f"f_rest_{i}"] for i in range(n_rest)], 1) if n_rest else np.zeros((n, 0), np.float32)
+        return {
+            "means": np.stack([p["x"], p["y"], p["z"]], 1),
+            "quats": np.stack([p[f"rot_{i}"] for i in range(4)], 1),
+            "scales": np.stack([p[f"scale_{i}"] for i in range(3)], 1),
+            "opacities": p["opacity"],
+            "sh0": np.stack([p[f"f_dc_{i}"] for i in range(3)], 1)[:, None, :],
+            "shN": rest.reshape(n, 3, n_rest // 3).transpose(0, 2, 1).copy(),
+        }
+    except KeyError as e:
+        raise InputError(f"{path}: 3DGS PLY lacks property {e.args[0]!r}") from None
+
+
+def write_point_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray,
+                    extra: dict[str, np.ndarray] | None = None) -> None:
+    """Coloured point cloud: x y z (float), red green blue (uchar), then `extra` integer properties (int32),
+    e.g. {"label": ...}. MeshLab/CloudCompare/Open3D read it."""
+    xyz = np.asarray(xyz, np.float32)
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8:
+        raise ValueError("write_point_ply: rgb must be uint8 [N, 3]")
+    props = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+             "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]}
+    for k, v in (extra or {}).items():
+        v = np.asarray(v)
+        if not np.issubdtype(v.dtype, np.integer):
+            raise ValueError(f"write_point_ply: extra property {k!r} must be integer")
+        props[k] = v.astype(np.int32)
+    write_ply(path, props)

@@ -1,0 +1,255 @@
+"""Zarr v3 artifact stores: schema-checked, compressed, coarsely chunked, committed atomically.
+
+Why this shape:
+- DVC hashes every file of a directory output, so each array is cut into a handful of ~32 MB chunks (a store is
+  tens of files, not thousands).
+- A stage writes into a hidden temporary sibling and renames it into place only when every field is written and
+  validated, so a killed run leaves either no store or the complete previous one — never a torn one.
+- Attributes record stage, resolved params, schema name/version and package version, and nothing time- or
+  machine-dependent, so the same inputs and params give byte-identical stores (DVC hashes stay stable).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import ZstdCodec
+
+from pipeline import __version__
+from pipeline.errors import StoreError
+
+CHUNK_BYTES = 32 * 2**20
+STR = "str"  # dtype tag for variable-length UTF-8 text arrays
+
+
+@dataclass(frozen=True)
+class Field:
+    """One array of a store: name, dtype and shape pattern (ints are fixed sizes, strings are shared symbols)."""
+
+    name: str
+    dtype: str
+    shape: tuple[int | str, ...]
+    optional: bool = False
+
+
+@dataclass(frozen=True)
+class Schema:
+    name: str
+    version: int
+    fields: tuple[Field, ...]
+    attrs: tuple[str, ...] = ()  # attribute keys that must be present
+
+    def field(self, name: str) -> Field:
+        for f in self.fields:
+            if f.name == name:
+                return f
+        raise KeyError(name)
+
+
+def _chunks(shape: tuple[int, ...], itemsize: int) -> tuple[int, ...]:
+    """Chunk along axis 0 only, ~CHUNK_BYTES per chunk (whole array if small)."""
+    if not shape:
+        return ()
+    row = max(1, int(np.prod(shape[1:], dtype=np.int64)) * itemsize)
+    n0 = max(1, min(shape[0], CHUNK_BYTES // row))
+    return (n0, *[max(1, s) for s in shape[1:]])
+
+
+def _check(schema: Schema, where: str, arrays: Mapping[str, tuple[tuple[int, ...], str]]) -> dict[str, int]:
+    """Validate names/dtypes/shapes against the schema; returns the resolved symbolic sizes."""
+    sizes: dict[str, int] = {}
+    for f in schema.fields:
+        if f.name not in arrays:
+            if f.optional:
+                continue
+            raise StoreError(f"{where}: field '{f.name}' is missing")
+        shape, dtype = arrays[f.name]
+        if dtype != f.dtype:
+            raise StoreError(f"{where}: field '{f.name}' has dtype {dtype}, expected {f.dtype}")
+        if len(shape) != len(f.shape):
+            raise StoreError(f"{where}: field '{f.name}' has {len(shape)} dims {tuple(shape)}, expected "
+                             f"{len(f.shape)} {f.shape}")
+        for ax, (got, want) in enumerate(zip(shape, f.shape)):
+            if isinstance(want, int):
+                if got != want:
+                    raise StoreError(f"{where}: field '{f.name}' axis {ax} is {got}, expected {want}")
+            elif sizes.setdefault(want, got) != got:
+                raise StoreError(f"{where}: field '{f.name}' axis {ax} ({want}) is {got}, but {want} = "
+                                 f"{sizes[want]} elsewhere in the store")
+    extra = sorted(set(arrays) - {f.name for f in schema.fields})
+    if extra:
+        raise StoreError(f"{where}: field '{extra[0]}' is not in schema {schema.name} v{schema.version}")
+    return sizes
+
+
+def _dtype_tag(arr: Any) -> str:
+    dt = np.dtype(arr.dtype) if not isinstance(arr, zarr.Array) else arr.dtype
+    if getattr(dt, "kind", "") in ("U", "T", "O") or str(dt).startswith("<U") or "String" in type(dt).__name__:
+        return STR
+    return str(np.dtype(dt))
+
+
+def _json_safe(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+class StoreWriter:
+    """Write a store field by field into a temporary sibling; `commit()` validates and renames it into place.
+
+    Use as a context manager: leaving the block with an exception removes the temporary store.
+    Large fields can be created empty with `create()` and filled slab by slab (write whole chunks along axis 0).
+    """
+
+    def __init__(self, path: Path, schema: Schema, *, stage: str, params: Any, attrs: Mapping[str, Any] | None = None):
+        self.path = Path(path)
+        self.schema = schema
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        _clean_stale(self.path)
+        self.tmp = self.path.parent / f".{self.path.name}.tmp-{os.getpid()}"
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        self.root = zarr.open_group(str(self.tmp), mode="w", zarr_format=3)
+        meta = {"stage": stage, "schema": schema.name, "schema_version": schema.version,
+                "package_version": __version__, "params": _json_safe(params)}
+        meta.update(_json_safe(dict(attrs or {})))
+        self.root.attrs.update(meta)
+        self._done = False
+
+    def create(self, name: str, shape: tuple[int, ...], dtype: str) -> zarr.Array:
+        f = self.schema.field(name)
+        if dtype != f.dtype:
+            raise TypeError(f"{name}: dtype {dtype} != schema {f.dtype}")  # a bug, not user input
+        zdtype = str if dtype == STR else dtype
+        itemsize = 16 if dtype == STR else np.dtype(dtype).itemsize
+        return self.root.create_array(name, shape=tuple(int(s) for s in shape), dtype=zdtype,
+                                      chunks=_chunks(tuple(shape), itemsize), compressors=ZstdCodec(level=3),
+                                      fill_value="" if dtype == STR else 0)
+
+    def write(self, name: str, data: Any) -> None:
+        f = self.schema.field(name)
+        if f.dtype == STR:
+            arr = np.asarray(list(data), dtype=object).astype(str) if len(data) else np.zeros((0,), dtype="<U1")
+        else:
+            arr = np.ascontiguousarray(np.asarray(data))
+        tag = _dtype_tag(arr)
+        if tag != f.dtype:
+            raise StoreError(f"{self.path}: field '{name}' has dtype {tag}, expected {f.dtype}")
+        z = self.create(name, arr.shape, f.dtype)
+        if arr.size:
+            z[...] = arr
+
+    def set_attrs(self, **attrs: Any) -> None:
+        self.root.attrs.update(_json_safe(attrs))
+
+    def commit(self) -> None:
+        arrays = {name: (tuple(a.shape), _dtype_tag(a)) for name, a in self.root.arrays()}
+        _check(self.schema, str(self.path), arrays)
+        missing = [k for k in self.schema.attrs if k not in self.root.attrs]
+        if missing:
+            raise StoreError(f"{self.path}: attribute '{missing[0]}' is missing")
+        old = self.path.parent / f".{self.path.name}.old-{os.getpid()}"
+        if self.path.exists():
+            os.replace(self.path, old)
+        os.replace(self.tmp, self.path)
+        if old.exists():
+            shutil.rmtree(old)
+        self._done = True
+
+    def abort(self) -> None:
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> "StoreWriter":
+        return self
+
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        if exc_type is None and not self._done:
+            try:
+                self.commit()
+            except BaseException:
+                self.abort()
+                raise
+        elif exc_type is not None:
+            self.abort()
+
+
+def _clean_stale(path: Path) -> None:
+    """Remove temporaries left by killed writers (their pid is gone)."""
+    for p in path.parent.glob(f".{path.name}.tmp-*"):
+        shutil.rmtree(p, ignore_errors=True)
+    for p in path.parent.glob(f".{path.name}.old-*"):
+        if path.exists():
+            shutil.rmtree(p, ignore_errors=True)
+        else:  # killed between the two renames: the old store is complete, put it back
+            os.replace(p, path)
+
+
+def write_store(path: Path, schema: Schema, arrays: Mapping[str, Any], *, stage: str, params: Any,
+                attrs: Mapping[str, Any] | None = None) -> None:
+    """Write all fields at once and commit (small stores)."""
+    with StoreWriter(path, schema, stage=stage, params=params, attrs=attrs) as w:
+        for name, data in arrays.items():
+            w.write(name, data)
+
+
+@dataclass
+class Store:
+    """A validated, read-only store. `store["name"]` reads a whole field as numpy; `store.array(name)` is lazy."""
+
+    path: Path
+    schema: Schema
+    group: Any
+    sizes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self.group.attrs)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.group
+
+    def array(self, name: str) -> zarr.Array:
+        if name not in self.group:
+            raise StoreError(f"{self.path}: field '{name}' is missing")
+        return self.group[name]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        a = self.array(name)
+        out = a[...]
+        if self.schema.field(name).dtype == STR:
+            return np.array([str(v) for v in np.asarray(out).ravel()], dtype=object).reshape(np.shape(out))
+        return np.asarray(out)
+
+    def names(self, name: str) -> list[str]:
+        return [str(s) for s in self[name]]
+
+
+def open_store(path: Path, schema: Schema) -> Store:
+    """Open and validate names, shapes, dtypes and schema version up front; errors name the store and field."""
+    path = Path(path)
+    if not (path / "zarr.json").is_file():
+        raise StoreError(f"{path}: store not found (run the stage that writes it first)")
+    try:
+        g = zarr.open_group(str(path), mode="r")
+    except Exception as e:  # corrupt metadata
+        raise StoreError(f"{path}: not a readable Zarr store ({type(e).__name__}: {e})") from None
+    attrs = dict(g.attrs)
+    if attrs.get("schema") != schema.name:
+        raise StoreError(f"{path}: attribute 'schema' is {attrs.get('schema')!r}, expected {schema.name!r}")
+    if attrs.get("schema_version") != schema.version:
+        raise StoreError(f"{path}: attribute 'schema_version' is {attrs.get('schema_version')!r}, expected "
+                         f"{schema.version} (rerun the stage that writes it)")
+    for k in schema.attrs:
+        if k not in attrs:
+            raise StoreError(f"{path}: attribute '{k}' is missing")
+    arrays = {name: (tuple(a.shape), _dtype_tag(a)) for name, a in g.arrays()}
+    sizes = _check(schema, str(path), arrays)
+    return Store(path, schema, g, sizes)

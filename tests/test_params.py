@@ -1,0 +1,86 @@
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.errors import ParamError
+from pipeline.params import ParamsFile, from_dict
+
+
+@dataclass(frozen=True)
+class Inner:
+    k: int = 1
+
+
+@dataclass(frozen=True)
+class Cfg:
+    iterations: int = 10
+    lr: float = 0.1
+    levels: tuple[str, ...] = ("s", "m", "l")
+    flag: bool = False
+    inner: Inner = Inner()
+
+    def validate(self):
+        if self.iterations < 1:
+            raise ParamError("iterations: must be >= 1")
+
+
+def test_types_and_conversion():
+    c = from_dict(Cfg, {"iterations": 5, "lr": 1, "levels": ["m"], "inner": {"k": 3}}, "p: stage1")
+    assert c == Cfg(5, 1.0, ("m",), False, Inner(3))
+
+
+@pytest.mark.parametrize("data, msg", [
+    ({"iteration": 5}, r"p: stage1\.iteration: unknown parameter"),
+    ({"iterations": "5"}, r"p: stage1\.iterations: expected an integer, got '5'"),
+    ({"iterations": 5.5}, r"stage1\.iterations: expected an integer"),
+    ({"iterations": True}, r"stage1\.iterations: expected an integer"),
+    ({"lr": "1e-3"}, r"stage1\.lr: expected a number.*1\.0e-3"),
+    ({"levels": "s"}, r"stage1\.levels: expected a list"),
+    ({"flag": 1}, r"stage1\.flag: expected true/false"),
+    ({"inner": {"q": 1}}, r"stage1\.inner\.q: unknown parameter"),
+    ({"iterations": 0}, r"p: stage1\.iterations: must be >= 1"),
+])
+def test_rejections_name_the_key(data, msg):
+    with pytest.raises(ParamError, match=msg):
+        from_dict(Cfg, data, "p: stage1")
+
+
+def _write(tmp_path: Path, doc: dict) -> Path:
+    p = tmp_path / "params.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return p
+
+
+def test_profiles_override(tmp_path):
+    p = _write(tmp_path, {"scenes": {"demo": "small", "big": "paper"}, "stage1": {"iterations": 30000, "lr": 0.5},
+                          "profiles": {"paper": {"stage1": {}}, "small": {"stage1": {"iterations": 100}}}})
+    pf = ParamsFile.load(p)
+    assert pf.get("stage1", pf.profile_of("demo"), Cfg).iterations == 100
+    assert pf.get("stage1", pf.profile_of("demo"), Cfg).lr == 0.5
+    assert pf.get("stage1", pf.profile_of("big"), Cfg).iterations == 30000
+    with pytest.raises(ParamError, match=r"scenes\.nope: scene is not listed"):
+        pf.profile_of("nope")
+    with pytest.raises(ParamError, match=r"profiles\.paper\.stage2: missing"):
+        pf.section("stage2", "paper")
+
+
+def test_repo_params_yaml_is_valid():
+    """Every stage namespace of the real params.yaml validates for every scene's profile."""
+    from pipeline.cli import STAGE_MODULES, make_context
+    import importlib
+
+    root = Path(__file__).resolve().parents[1]
+    pf = ParamsFile.load(root / "params.yaml")
+    for scene in pf.scenes():
+        for m in STAGE_MODULES:
+            try:
+                mod = importlib.import_module(f"stages.{m}")
+            except ModuleNotFoundError:
+                continue
+            if m == "synth":
+                continue
+            make_context(mod.NAME, tuple(mod.NAMESPACES), scene, None, root / "params.yaml", root)

@@ -1,0 +1,131 @@
+"""Import round-trips: a pycolmap-written model -> views.zarr -> the same K and poses; bad scenes are clear errors."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pipeline.errors import InputError
+from pipeline.scene import ImportConfig, import_lerf_scene
+
+
+def _rot(rng):
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def make_scene(root: Path, n=4, sizes=None, model="PINHOLE", text=False, seed=0) -> dict:
+    """A tiny LERF-layout scene written with pycolmap; returns the ground truth."""
+    import pycolmap
+
+    rng = np.random.default_rng(seed)
+    sizes = sizes or [(40, 30)] * n
+    (root / "images").mkdir(parents=True)
+    (root / "sparse" / "0").mkdir(parents=True)
+    rec = pycolmap.Reconstruction()
+    cams = {}
+    gt = {"K": [], "w2c": [], "names": []}
+    for i in range(n):
+        w, h = sizes[i]
+        if (w, h) not in cams:
+            cid = len(cams) + 1
+            params = [50.0 + cid, 52.0 + cid, w / 2 + 0.3, h / 2 - 0.2] if model == "PINHOLE" else [50.0, w / 2, h / 2, 0.01]
+            cam = pycolmap.Camera(model=model, width=w, height=h, params=params, camera_id=cid)
+            rec.add_camera_with_trivial_rig(cam)
+            cams[(w, h)] = cid
+        cid = cams[(w, h)]
+        R, t = _rot(rng), rng.normal(size=3)
+        name = f"frame_{i + 1:05d}.png"
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=cid, image_id=i + 1),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+        Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(root / "images" / name)
+        w2c = np.eye(4)
+        w2c[:3, :3], w2c[:3, 3] = R, t
+        gt["w2c"].append(w2c)
+        gt["K"].append(rec.cameras[cid].calibration_matrix())
+        gt["names"].append(name)
+    pts = rng.normal(size=(7, 3))
+    for p in pts:
+        rec.add_point3D(p, pycolmap.Track(), np.array([10, 20, 30], np.uint8))
+    if text:
+        rec.write_text(str(root / "sparse" / "0"))
+    else:
+        rec.write(str(root / "sparse" / "0"))
+    gt["points"] = pts
+    return gt
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_roundtrip_K_and_poses(tmp_path, text):
+    gt = make_scene(tmp_path / "s", text=text)
+    v = import_lerf_scene(tmp_path / "s", ImportConfig())
+    assert v.names == gt["names"]
+    np.testing.assert_allclose(v.K, np.stack(gt["K"]), atol=1e-5)
+    np.testing.assert_allclose(v.w2c, np.stack(gt["w2c"]), atol=1e-5)
+    np.testing.assert_allclose(np.sort(v.points_xyz, 0), np.sort(gt["points"], 0), atol=1e-5)
+    assert v.images.shape == (4, 30, 40, 3) and v.train.all() and v.eval.all()
+
+
+def test_three_file_legacy_model(tmp_path):
+    gt = make_scene(tmp_path / "s", text=True)
+    for f in ("rigs.txt", "frames.txt"):
+        (tmp_path / "s" / "sparse" / "0" / f).unlink()
+    v = import_lerf_scene(tmp_path / "s", ImportConfig())
+    np.testing.assert_allclose(v.w2c, np.stack(gt["w2c"]), atol=1e-5)
+
+
+def test_downscale_scales_K(tmp_path):
+    gt = make_scene(tmp_path / "s")
+    v = import_lerf_scene(tmp_path / "s", ImportConfig(downscale=2))
+    assert v.images.shape == (4, 15, 20, 3)
+    np.testing.assert_allclose(v.K[:, :2], np.stack(gt["K"])[:, :2] / 2, atol=1e-5)
+
+
+def test_cameras_of_different_sizes_are_resized(tmp_path):
+    gt = make_scene(tmp_path / "s", sizes=[(40, 30), (40, 30), (80, 50), (40, 30)])
+    v = import_lerf_scene(tmp_path / "s", ImportConfig())
+    assert v.images.shape == (4, 30, 40, 3)
+    np.testing.assert_allclose(v.K[2, 0], gt["K"][2][0] * 0.5, atol=1e-5)
+    np.testing.assert_allclose(v.K[2, 1], gt["K"][2][1] * 30 / 50, atol=1e-5)
+
+
+def test_holdout_split(tmp_path):
+    make_scene(tmp_path / "s", n=5)
+    v = import_lerf_scene(tmp_path / "s", ImportConfig(holdout_every=2))
+    assert v.eval.tolist() == [True, False, True, False, True] and (v.train == ~v.eval).all()
+
+
+@pytest.mark.parametrize("break_it, msg", [
+    (lambda s: shutil.rmtree(s / "images"), r"images: images folder not found"),
+    (lambda s: shutil.rmtree(s / "sparse"), r"sparse/0: COLMAP model folder not found"),
+    (lambda s: (s / "images" / "frame_00002.png").unlink(), r"frame_00002\.png: image named in the COLMAP model"),
+    (lambda s: (s / "images" / "frame_00003.png").write_bytes(b"\x89PNG\r\n\x1a\n trunc"), r"frame_00003\.png: unreadable image"),
+    (lambda s: Image.new("I;16", (40, 30)).save(s / "images" / "frame_00001.png"), r"frame_00001\.png: image mode is I;16 \(16-bit\)"),
+    (lambda s: Image.new("L", (40, 30)).save(s / "images" / "frame_00001.png"), r"frame_00001\.png: image mode is L \(not RGB\)"),
+    (lambda s: (s / "sparse" / "0" / "images.bin").write_bytes((s / "sparse" / "0" / "images.bin").read_bytes()[:37]), r"sparse/0: unreadable COLMAP model"),
+])
+def test_bad_scenes(tmp_path, break_it, msg):
+    make_scene(tmp_path / "s")
+    break_it(tmp_path / "s")
+    with pytest.raises(InputError, match=msg):
+        import_lerf_scene(tmp_path / "s", ImportConfig())
+
+
+def test_distorted_model_rejected(tmp_path):
+    make_scene(tmp_path / "s", model="SIMPLE_RADIAL")
+    with pytest.raises(InputError, match="distorted model SIMPLE_RADIAL; undistort first"):
+        import_lerf_scene(tmp_path / "s", ImportConfig())
+
+
+def test_empty_model(tmp_path):
+    import pycolmap
+
+    (tmp_path / "s" / "images").mkdir(parents=True)
+    (tmp_path / "s" / "sparse" / "0").mkdir(parents=True)
+    pycolmap.Reconstruction().write(str(tmp_path / "s" / "sparse" / "0"))
+    with pytest.raises(InputError, match="the model has no images"):
+        import_lerf_scene(tmp_path / "s", ImportConfig())
