@@ -39,6 +39,9 @@ class StageContext:
     namespaces: tuple[str, ...]
 
     def get(self, namespace: str, cls: type[T]) -> T:
+        if namespace.endswith(".<scene>"):  # a per-scene entry, e.g. synth.<scene>
+            ns = namespace[: -len(".<scene>")]
+            return self.params.scene_entry(ns, self.paths.scene, cls)
         if namespace not in self.namespaces:  # a stage reading a key dvc.yaml does not declare is a bug
             raise RuntimeError(f"stage {self.name} reads undeclared namespace {namespace}")
         return self.params.get(namespace, self.profile, cls)
@@ -69,7 +72,8 @@ def make_context(name: str, namespaces: tuple[str, ...], scene: str, profile: st
     prof = profile or pf.profile_of(scene)
     base = pf.base(prof)
     for ns in namespaces:  # reject unknown keys / wrong types of every namespace before any work starts
-        pf.section(ns, prof)
+        if not ns.endswith(".<scene>"):
+            pf.section(ns, prof)
     return StageContext(name, ScenePaths(root.resolve(), scene), pf, prof, base, namespaces)
 
 
@@ -123,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     except click.exceptions.ClickException as e:
         print(f"opengaff: error: {e.format_message().strip().splitlines()[0]}", file=sys.stderr)
         sys.exit(e.exit_code or 1)
-    except click.exceptions.Abort:
+    except typer.Abort:
         print("opengaff: aborted", file=sys.stderr)
         sys.exit(130)
     except KeyboardInterrupt:

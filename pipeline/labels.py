@@ -13,7 +13,7 @@ import hashlib
 import json
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -25,7 +25,7 @@ from pipeline.progress import log
 _INT32_LIMIT = 2**31 - 1
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CategoryGT:
     """All annotations of one query text in one frame: the OR of its polygons and every bbox (x1<=x2, y1<=y2)."""
 
@@ -34,7 +34,7 @@ class CategoryGT:
     boxes: np.ndarray  # float64 [k, 4] x_min, y_min, x_max, y_max (inclusive pixel coordinates)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FrameLabels:
     """One annotated frame. `categories` keeps first-appearance order (LangSplat's positives order)."""
 

@@ -202,6 +202,14 @@ class ParamsFile:
     def get(self, namespace: str, profile: str, cls: type[T]) -> T:
         return from_dict(cls, self.section(namespace, profile), f"{self.path.name}: {namespace}")
 
+    def scene_entry(self, namespace: str, scene: str, cls: type[T]) -> T:
+        """`<namespace>.<scene>` (per-scene settings such as the synthetic generator's)."""
+        ns = self.doc.get(namespace)
+        if not isinstance(ns, dict) or scene not in ns:
+            raise ParamError(f"{self.path}: {namespace}.{scene}: missing (scenes {namespace} can make: "
+                             f"{', '.join(ns) if isinstance(ns, dict) else 'none'})")
+        return from_dict(cls, ns[scene], f"{self.path.name}: {namespace}.{scene}")
+
     def base(self, profile: str) -> BaseParams:
         return self.get("base", profile, BaseParams)
 

@@ -32,6 +32,9 @@ MASKS = Schema("masks", 1, (
     Field("level", "int32", ("M",)),
     Field("mask", "int32", ("M",)),
     Field("object", "int32", ("M",), optional=True),
+    Field("bits", "uint8", ("B",)),  # every full mask, cropped to `crop` and bit-packed (pipeline/maskpack.py)
+    Field("bit_offset", "int64", ("M",)),
+    Field("crop", "int32", ("M", 4)),
 ), attrs=("scene", "levels", "backend"))
 
 FEATURES = Schema("features", 1, (

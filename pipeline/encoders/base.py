@@ -9,8 +9,16 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+import torch
 
 LEVELS: tuple[str, ...] = ("default", "s", "m", "l")
+
+
+def resolve_device(device: str | torch.device | None = None) -> torch.device:
+    """None/"auto" -> cuda when available, else cpu."""
+    if device is None or device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
 
 
 @dataclass(frozen=True)

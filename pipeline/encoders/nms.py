@@ -91,7 +91,7 @@ def langsplat_mask_nms_reference(masks: np.ndarray | torch.Tensor, scores: np.nd
     valid = torch.nonzero(areas_all > 0).squeeze(1)
     if valid.numel() == 0:
         return np.zeros((0,), np.int64)
-    scores_v, order = s[valid].sort(0, descending=True, stable=True)
+    scores_v, order = s[valid].sort(dim=0, descending=True, stable=True)
     idx = valid[order]
     num = idx.shape[0]
     masks_ord = m[idx]

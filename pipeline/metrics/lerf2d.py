@@ -137,12 +137,17 @@ def clean_mask(mask: np.ndarray, protocol: Protocol2D = "langsplat") -> np.ndarr
 
 # ---------------------------------------------------------------------------------------------- scoring pieces
 
-def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
-    """|pred & gt| / |pred | gt| on boolean masks; 0 when the union is empty (the peers would give NaN)."""
+def mask_iou(pred: np.ndarray, gt: np.ndarray, dtype: type = np.float64) -> float:
+    """|pred & gt| / |pred | gt| on boolean masks; 0 when the union is empty (the peers would give NaN).
+
+    dtype float32 reproduces LangSplatV2, whose torch int/int division rounds the IoU to float32.
+    """
     p = np.asarray(pred) != 0
     g = np.asarray(gt) != 0
     union = int(np.logical_or(p, g).sum())
-    return float(np.logical_and(p, g).sum()) / union if union else 0.0
+    if not union:
+        return 0.0
+    return float(dtype(np.logical_and(p, g).sum()) / dtype(union))
 
 
 def predict_mask(r: np.ndarray, protocol: Protocol2D = "langsplat",
@@ -209,7 +214,7 @@ def evaluate_query_2d(relevancy_levels: np.ndarray | torch.Tensor, gt: CategoryG
     for r in rel:
         pred, s = predict_mask(r, protocol, mask_thresh)
         masks.append(pred)
-        ious.append(mask_iou(pred, gt.mask))
+        ious.append(mask_iou(pred, gt.mask, np.float64 if protocol == "langsplat" else np.float32))
         scores.append(float(s.max()))
         filt = box_filter(r, protocol)  # fresh, unmixed map
         loc_scores.append(float(filt.max()))

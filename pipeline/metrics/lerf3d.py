@@ -47,7 +47,8 @@ def iou_3d(pred: np.ndarray | None, gt: np.ndarray) -> float:
         return 0.0
     p = np.asarray(pred) != 0
     if p.shape != g.shape:
-        raise InputError(f"3D prediction mask is {p.shape[0]}x{p.shape[1]} but the GT mask is {g.shape[0]}x{g.shape[1]}")
+        raise InputError(f"3D prediction mask is {'x'.join(map(str, p.shape))} but the GT mask is "
+                         f"{'x'.join(map(str, g.shape))}")
     union = int(np.logical_or(p, g).sum())
     return float(np.logical_and(p, g).sum()) / union if union else 0.0
 

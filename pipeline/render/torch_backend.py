@@ -15,6 +15,8 @@ by the batch element budget in both passes, not by the number of pixel-Gaussian 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
@@ -26,18 +28,16 @@ MAX_ALPHA = 0.999  # gsplat clamps alpha to 0.999f
 T_EPS = 1e-4  # gsplat stops a pixel when the transmittance would drop to <= 1e-4
 
 
-def _tile_pixels(plan: TilePlan, tiles: Tensor, dtype: torch.dtype) -> Tensor:
-    """Pixel centres of global tile ids [B] -> [B, P, 2] (x, y), P = tile_size^2, row-major in the tile."""
+def _tile_axes(plan: TilePlan, tiles: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """Pixel-centre x of the tile columns and y of the tile rows, each [B, ts], for global tile ids [B]."""
     ts = plan.tile_size
     local = tiles % plan.n_tiles
     ty = torch.div(local, plan.tile_width, rounding_mode="floor")
     tx = local % plan.tile_width
     ar = torch.arange(ts, device=tiles.device)
-    py = (ty[:, None] * ts + ar[None, :]).to(dtype) + 0.5  # [B, ts]
     px = (tx[:, None] * ts + ar[None, :]).to(dtype) + 0.5  # [B, ts]
-    grid_y = py[:, :, None].expand(-1, ts, ts)
-    grid_x = px[:, None, :].expand(-1, ts, ts)
-    return torch.stack([grid_x, grid_y], dim=-1).reshape(tiles.shape[0], ts * ts, 2)  # [B, P, 2]
+    py = (ty[:, None] * ts + ar[None, :]).to(dtype) + 0.5  # [B, ts]
+    return px, py
 
 
 def _to_tiles(img: Tensor, plan: TilePlan) -> Tensor:
@@ -57,27 +57,46 @@ def _from_tiles(tiles: Tensor, plan: TilePlan, height: int, width: int) -> Tenso
     return img[:, :height, :width].contiguous()
 
 
-def _alphas(m2: Tensor, con: Tensor, op: Tensor, pix: Tensor) -> dict[str, Tensor]:
-    """Per (tile pixel, listed Gaussian) alphas and transmittances for one batch. All [B, P, K]."""
-    dx = m2[:, None, :, 0] - pix[:, :, None, 0]  # [B, P, K]
-    dy = m2[:, None, :, 1] - pix[:, :, None, 1]  # [B, P, K]
+@dataclass
+class _Batch:
+    """Per (tile pixel, listed Gaussian) quantities of one batch; full tensors are [B, P, K], P = ts * ts.
+
+    The pixel grid of a tile is separable (x by column, y by row), so dx is [B, ts, K] per column and dy
+    [B, ts, K] per row, and only sigma and what follows it are full size.
+    """
+
+    dx: Tensor  # [B, ts(col), K] mean2d.x - pixel x
+    dy: Tensor  # [B, ts(row), K] mean2d.y - pixel y
+    vis: Tensor  # [B, P, K] exp(-sigma)
+    a_raw: Tensor  # [B, P, K] opacity * exp(-sigma), unclamped
+    alpha: Tensor  # [B, P, K] alpha actually composited (0 where skipped or after the early stop)
+    t_excl: Tensor  # [B, P, K] transmittance in front of each Gaussian
+    t_final: Tensor  # [B, P] transmittance after the last composited Gaussian
+    w: Tensor  # [B, P, K] blending weight alpha * T
+
+
+def _alphas(m2: Tensor, con: Tensor, op: Tensor, px: Tensor, py: Tensor) -> _Batch:
+    """m2 [B, K, 2], con [B, K, 3], op [B, K], px/py [B, ts] -> alphas and transmittances of the batch."""
+    B, K = op.shape
+    ts = px.shape[1]
+    dx = m2[:, None, :, 0] - px[:, :, None]  # [B, ts(col), K]
+    dy = m2[:, None, :, 1] - py[:, :, None]  # [B, ts(row), K]
     ca, cb, cc = con[:, None, :, 0], con[:, None, :, 1], con[:, None, :, 2]  # [B, 1, K]
-    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy  # [B, P, K]
-    vis = torch.exp(-sigma)
-    a_raw = op[:, None, :] * vis  # [B, P, K]
+    # -sigma = -(0.5 a dx^2 + 0.5 c dy^2 + b dx dy), built [B, row, col, K] from the per-axis parts
+    neg_quad = -(0.5 * ca * dx * dx)[:, None, :, :] - (0.5 * cc * dy * dy)[:, :, None, :]  # [B, ts, ts, K]
+    neg_sigma = torch.addcmul(neg_quad, (-cb * dx)[:, None, :, :], dy[:, :, None, :]).reshape(B, ts * ts, K)
+    vis = torch.exp(neg_sigma)  # [B, P, K]
+    a_raw = vis * op[:, None, :]
     alpha = torch.clamp_max(a_raw, MAX_ALPHA)
-    use = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
-    alpha = torch.where(use, alpha, torch.zeros_like(alpha))
+    alpha = alpha * ((alpha >= ALPHA_THRESHOLD) & (neg_sigma <= 0))  # gsplat skips sigma < 0 and alpha < 1/255
     t_incl = torch.cumprod(1.0 - alpha, dim=-1)  # [B, P, K] transmittance after each Gaussian
-    keep = t_incl > T_EPS  # early stop: exclusive of the Gaussian that would cross the threshold
-    use = use & keep
-    alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
+    keep = t_incl > T_EPS  # a prefix: the early stop excludes the Gaussian that would cross 1e-4
+    n_keep = keep.sum(dim=-1, keepdim=True)  # [B, P, 1]
+    alpha = alpha * keep
     t_excl = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], dim=-1)  # [B, P, K]
-    t_final = torch.where(keep, t_incl, torch.ones_like(t_incl)).amin(dim=-1)  # [B, P]
-    return {
-        "dx": dx, "dy": dy, "vis": vis, "a_raw": a_raw, "alpha": alpha, "use": use,
-        "t_excl": t_excl, "t_final": t_final, "w": alpha * t_excl,
-    }  # fmt: skip
+    last = torch.gather(t_incl, -1, (n_keep - 1).clamp_min(0))[..., 0]  # [B, P]
+    t_final = torch.where(n_keep[..., 0] > 0, last, torch.ones_like(last))
+    return _Batch(dx=dx, dy=dy, vis=vis, a_raw=a_raw, alpha=alpha, t_excl=t_excl, t_final=t_final, w=alpha * t_excl)
 
 
 def _flat_with_pad(x: Tensor) -> Tensor:
@@ -101,11 +120,11 @@ class _Composite(torch.autograd.Function):
         t_fin = colors.new_ones(C * plan.n_tiles, P)  # [CT, P]
         for batch in plan.batches:
             g = batch.gauss  # [B, K]
-            pix = _tile_pixels(plan, batch.tiles, means2d.dtype)  # [B, P, 2]
-            r = _alphas(m2[g], con[g], op[g], pix)
+            px, py = _tile_axes(plan, batch.tiles, means2d.dtype)  # [B, ts] each
+            r = _alphas(m2[g], con[g], op[g], px, py)
             cam = torch.div(batch.tiles, plan.n_tiles, rounding_mode="floor")  # [B]
-            out[batch.tiles] = torch.bmm(r["w"], col[g]) + r["t_final"][..., None] * bg[cam][:, None, :]
-            t_fin[batch.tiles] = r["t_final"]
+            out[batch.tiles] = torch.baddbmm(r.t_final[..., None] * bg[cam][:, None, :], r.w, col[g])
+            t_fin[batch.tiles] = r.t_final
         render = _from_tiles(out, plan, height, width)  # [C, H, W, D]
         alphas = _from_tiles(1.0 - t_fin[..., None], plan, height, width)  # [C, H, W, 1]
         ctx.save_for_backward(means2d, conics, opacities, colors, backgrounds, alphas)
@@ -116,51 +135,61 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, v_render, v_alphas):
+        """gsplat's RasterizeToPixels3DGSBwd derivatives, vectorised over (pixel, Gaussian) per batch."""
         means2d, conics, opacities, colors, backgrounds, alphas = ctx.saved_tensors
         plan: TilePlan = ctx.plan
         C, N, D = colors.shape
+        ts = plan.tile_size
         m2, con = _flat_with_pad(means2d), _flat_with_pad(conics)
         op, col = _flat_with_pad(opacities), _flat_with_pad(colors)
         bg = backgrounds if backgrounds is not None else colors.new_zeros(C, D)  # [C, D]
-        vr = _to_tiles(v_render, plan)  # [CT, P, D]
-        va = _to_tiles(v_alphas, plan)[..., 0]  # [CT, P]
+        vr = _to_tiles(v_render.contiguous(), plan)  # [CT, P, D]
+        va = _to_tiles(v_alphas.contiguous(), plan)[..., 0]  # [CT, P]
         g_m2, g_con = torch.zeros_like(m2), torch.zeros_like(con)
         g_op, g_col = torch.zeros_like(op), torch.zeros_like(col)
         g_abs = torch.zeros_like(m2) if ctx.absgrad else None
         for batch in plan.batches:
             g = batch.gauss  # [B, K]
+            B, K = g.shape
             gm, gcn, gop, gcol = m2[g], con[g], op[g], col[g]
-            pix = _tile_pixels(plan, batch.tiles, means2d.dtype)
-            r = _alphas(gm, gcn, gop, pix)
+            px, py = _tile_axes(plan, batch.tiles, means2d.dtype)
+            r = _alphas(gm, gcn, gop, px, py)
             cam = torch.div(batch.tiles, plan.n_tiles, rounding_mode="floor")
             v_out, v_a_out = vr[batch.tiles], va[batch.tiles]  # [B, P, D], [B, P]
-            w, alpha, t_final = r["w"], r["alpha"], r["t_final"]
+            flat = g.reshape(-1)
             # colours: d out / d c_k = w_k
-            g_col.index_add_(0, g.reshape(-1), torch.bmm(w.transpose(1, 2), v_out).reshape(-1, D))
-            # alphas: d out/d alpha_k = T_k c_k - (sum_{j>k} w_j c_j + T_final bg) / (1 - alpha_k)
+            g_col.index_add_(0, flat, torch.bmm(r.w.transpose(1, 2), v_out).reshape(-1, D))
+            # alphas: d out / d alpha_k = T_k c_k - (sum_{j>k} w_j c_j + T_final bg) / (1 - alpha_k)
             gc = torch.bmm(v_out, gcol.transpose(1, 2))  # [B, P, K]  v_out . c_k
-            wgc = w * gc
+            wgc = r.w * gc
             behind = torch.flip(torch.cumsum(torch.flip(wgc, [-1]), -1), [-1]) - wgc  # [B, P, K]
             g_bg = (v_out * bg[cam][:, None, :]).sum(-1)  # [B, P]
-            ra = 1.0 / (1.0 - alpha)
-            v_alpha = r["t_excl"] * gc - (behind + (t_final * (g_bg - v_a_out))[..., None]) * ra
-            live = r["use"] & (r["a_raw"] <= MAX_ALPHA)  # the 0.999 clamp has no gradient
-            v_alpha = torch.where(live, v_alpha, torch.zeros_like(v_alpha))
-            v_sigma = -r["a_raw"] * v_alpha  # [B, P, K]
-            dx, dy = r["dx"], r["dy"]
-            ca, cb, cc = gcn[:, None, :, 0], gcn[:, None, :, 1], gcn[:, None, :, 2]
-            vx = v_sigma * (ca * dx + cb * dy)  # [B, P, K]
-            vy = v_sigma * (cb * dx + cc * dy)
-            flat = g.reshape(-1)
-            g_m2.index_add_(0, flat, torch.stack([vx.sum(1), vy.sum(1)], -1).reshape(-1, 2))
-            vcon = torch.stack(
-                [(0.5 * v_sigma * dx * dx).sum(1), (v_sigma * dx * dy).sum(1), (0.5 * v_sigma * dy * dy).sum(1)],
-                dim=-1,
-            )  # [B, K, 3]
-            g_con.index_add_(0, flat, vcon.reshape(-1, 3))
-            g_op.index_add_(0, flat, (r["vis"] * v_alpha).sum(1).reshape(-1))
-            if g_abs is not None:
-                g_abs.index_add_(0, flat, torch.stack([vx.abs().sum(1), vy.abs().sum(1)], -1).reshape(-1, 2))
+            tail = (r.t_final * (g_bg - v_a_out))[..., None]  # [B, P, 1] background and alpha-output terms
+            v_alpha = torch.addcmul(r.t_excl * gc, behind + tail, 1.0 / (1.0 - r.alpha), value=-1.0)
+            live = (r.alpha > 0) & (r.a_raw <= MAX_ALPHA)  # composited, and not on the 0.999 clamp
+            u = (r.vis * v_alpha) * live  # [B, P, K] = d L / d opacity per pixel; d L / d sigma = -opacity * u
+            g_op.index_add_(0, flat, u.sum(1).reshape(-1))
+            u4 = u.reshape(B, ts, ts, K)  # [B, row, col, K]
+            s_col = u4.sum(1)  # [B, col, K]
+            s_row = u4.sum(2)  # [B, row, K]
+            dx, dy = r.dx, r.dy  # [B, col, K], [B, row, K]
+            u_dx = (s_col * dx).sum(1)  # [B, K]  sum_p u dx
+            u_dy = (s_row * dy).sum(1)
+            u_dxx = (s_col * dx * dx).sum(1)
+            u_dyy = (s_row * dy * dy).sum(1)
+            u_dxy = ((u4 * dx[:, None, :, :]).sum(2) * dy).sum(1)
+            neg_op = -gop  # [B, K]
+            ca, cb, cc = gcn[..., 0], gcn[..., 1], gcn[..., 2]  # [B, K]
+            v_m2 = torch.stack([ca * u_dx + cb * u_dy, cb * u_dx + cc * u_dy], -1) * neg_op[..., None]
+            g_m2.index_add_(0, flat, v_m2.reshape(-1, 2))
+            v_con = torch.stack([0.5 * u_dxx, u_dxy, 0.5 * u_dyy], -1) * neg_op[..., None]  # [B, K, 3]
+            g_con.index_add_(0, flat, v_con.reshape(-1, 3))
+            if g_abs is not None:  # sum over pixels of |per-pixel d L / d mean2d| (AbsGS), as gsplat
+                ux = ca[:, None, None, :] * dx[:, None, :, :] + cb[:, None, None, :] * dy[:, :, None, :]
+                uy = cb[:, None, None, :] * dx[:, None, :, :] + cc[:, None, None, :] * dy[:, :, None, :]
+                au = u4.abs()
+                v_abs = torch.stack([(au * ux.abs()).sum((1, 2)), (au * uy.abs()).sum((1, 2))], -1) * gop[..., None]
+                g_abs.index_add_(0, flat, v_abs.reshape(-1, 2))
         if g_abs is not None:
             ctx.absgrad_target.absgrad = g_abs[:-1].reshape(C, N, 2)
         g_bg_out = None

@@ -26,7 +26,7 @@ class SynthConfig:
     height: int = 120
     fov_x_deg: float = 60.0  # horizontal field of view; fx = fy = width / (2 tan(fov_x / 2)), cx, cy = W/2, H/2
     n_points: int = 3000  # [lerf] sparse COLMAP points; [scannet] approximate number of mesh vertices
-    eval_frames: tuple[int, ...] = (3, 11, 19)  # [lerf] 1-based frame numbers that get label/*.json
+    eval_frames: tuple[int, ...] | None = None  # [lerf] 1-based frames with label/*.json; None: 3 spread frames
     seed: int = 0
     point_noise: float = 0.0  # [lerf] std (metres) of Gaussian noise added to sparse point positions
     object_point_frac: float = 0.5  # [lerf] share of each view's point budget drawn from object pixels
@@ -81,15 +81,22 @@ class SynthConfig:
                 or not 0.0 < el[0] <= el[1] < 90.0):
             _bad("elevation_deg", "must be a (min, max) tuple with 0 < min <= max < 90", el)
         ef = self.eval_frames
-        if not isinstance(ef, tuple) or not all(isinstance(x, int) and not isinstance(x, bool) for x in ef):
-            _bad("eval_frames", "must be a tuple of ints", ef)
-        if self.kind == "lerf":
-            if len(set(ef)) != len(ef):
-                _bad("eval_frames", "must not repeat a frame", ef)
-            for x in ef:
-                if not 1 <= x <= self.n_views:
-                    _bad("eval_frames", f"frame numbers are 1-based and must be <= n_views={self.n_views}", ef)
+        if ef is not None:
+            if not isinstance(ef, tuple) or not all(isinstance(x, int) and not isinstance(x, bool) for x in ef):
+                _bad("eval_frames", "must be None or a tuple of ints", ef)
+            if self.kind == "lerf":
+                if len(set(ef)) != len(ef):
+                    _bad("eval_frames", "must not repeat a frame", ef)
+                for x in ef:
+                    if not 1 <= x <= self.n_views:
+                        _bad("eval_frames", f"frame numbers are 1-based and must be <= n_views={self.n_views}", ef)
         return self
+
+    def label_frames(self) -> tuple[int, ...]:
+        """The 1-based frames that get LERF labels: eval_frames, or 3 spread over the ring (5, 13, 21 of 24)."""
+        if self.eval_frames is not None:
+            return self.eval_frames
+        return tuple(sorted({1 + int(self.n_views * (k + 0.5) / 3) for k in range(3)}))
 
     @property
     def fx(self) -> float:

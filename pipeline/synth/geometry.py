@@ -70,30 +70,47 @@ def rot_zyx(yaw_deg: float = 0.0, pitch_deg: float = 0.0, roll_deg: float = 0.0)
     return tuple(tuple(float(x) for x in row) for row in m)
 
 
+def rowmul(a: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """a @ M for a [..., k] and a small M [k, m], as k broadcast multiply-adds.
+
+    Deliberately not BLAS: OpenBLAS spins up threads for these skinny products, which is several times slower on
+    a loaded 2-core machine and makes the result depend on the thread count.
+    """
+    out = a[..., 0, None] * M[0]
+    for k in range(1, M.shape[0]):
+        out = out + a[..., k, None] * M[k]
+    return out
+
+
 def to_local(prim: Primitive, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World rays -> local frame. o [3] or [N, 3], d [N, 3] -> (ol, dl) with row-vector convention q = (p - c) R."""
     R = prim.R
-    return (o - prim.c) @ R, d @ R
+    return rowmul(o - prim.c, R), rowmul(d, R)
 
 
 def intersect(prim: Primitive, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Nearest positive hit distance of each ray, +inf on a miss. o [3] or [N, 3], d [N, 3] unit -> t [N]."""
+    """Nearest positive hit distance of each ray, +inf on a miss. o [3] or [N, 3], d [N, 3] unit -> t [N].
+
+    A shared origin (all rays of one camera) stays a [3] vector, so the per-ray work is on d only.
+    """
     ol, dl = to_local(prim, o, d)
-    ol = np.broadcast_to(ol, dl.shape)
+    cols_o = [ol[..., k] for k in range(3)]  # scalars (shared origin) or [N]
+    cols_d = [np.ascontiguousarray(dl[:, k]) for k in range(3)]  # [N] each
     if prim.kind == "ellipsoid":
-        return _hit_ellipsoid(ol, dl, prim.s)
+        return _hit_ellipsoid(cols_o, cols_d, prim.s)
     if prim.kind == "box":
-        return _hit_box(ol, dl, prim.s)
+        return _hit_box(cols_o, cols_d, prim.s)
     if prim.kind == "cylinder":
-        return _hit_cylinder(ol, dl, prim.s[0], prim.s[2])
+        return _hit_cylinder(cols_o, cols_d, float(prim.s[0]), float(prim.s[2]))
     raise ValueError(f"unknown primitive kind {prim.kind!r}")
 
 
-def _hit_ellipsoid(ol: np.ndarray, dl: np.ndarray, axes: np.ndarray) -> np.ndarray:
-    os_, ds = ol / axes, dl / axes  # unit-sphere space; t is unchanged by the scaling
-    a = np.einsum("ij,ij->i", ds, ds)  # [N]
-    b = np.einsum("ij,ij->i", os_, ds)
-    c = np.einsum("ij,ij->i", os_, os_) - 1.0
+def _hit_ellipsoid(o: list, d: list, axes: np.ndarray) -> np.ndarray:
+    os_ = [o[k] / axes[k] for k in range(3)]  # unit-sphere space; t is unchanged by the scaling
+    ds = [d[k] / axes[k] for k in range(3)]
+    a = ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2]  # [N]
+    b = os_[0] * ds[0] + os_[1] * ds[1] + os_[2] * ds[2]
+    c = os_[0] * os_[0] + os_[1] * os_[1] + os_[2] * os_[2] - 1.0
     disc = b * b - a * c
     ok = disc >= 0.0
     sq = np.sqrt(np.where(ok, disc, 0.0))
@@ -103,25 +120,25 @@ def _hit_ellipsoid(ol: np.ndarray, dl: np.ndarray, axes: np.ndarray) -> np.ndarr
     return np.where(ok & (t > EPS_T), t, np.inf)
 
 
-def _hit_box(ol: np.ndarray, dl: np.ndarray, half: np.ndarray) -> np.ndarray:
+def _hit_box(o: list, d: list, half: np.ndarray) -> np.ndarray:
+    tn = np.full(d[0].shape, -np.inf)
+    tf = np.full(d[0].shape, np.inf)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / dl  # [N, 3], +-inf where parallel
-        ta = (-half - ol) * inv
-        tb = (half - ol) * inv
-    # a ray parallel to a slab: inside the slab -> (-inf, inf), outside -> empty; nan from 0*inf fixed here
-    par = dl == 0.0
-    inside = np.abs(ol) <= half
-    lo = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
-    hi = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
-    tn = lo.max(axis=1)  # [N]
-    tf = hi.min(axis=1)
+        for k in range(3):
+            inv = 1.0 / d[k]  # +-inf where the ray is parallel to the slab
+            t1 = (-half[k] - o[k]) * inv
+            t2 = (half[k] - o[k]) * inv
+            # parallel and inside: (-inf, inf); parallel and outside: both the same infinity -> empty.
+            # fmin/fmax drop the nan of 0*inf (origin exactly on the slab plane).
+            np.fmax(tn, np.fmin(t1, t2), out=tn)
+            np.fmin(tf, np.fmax(t1, t2), out=tf)
     t = np.where(tn > EPS_T, tn, tf)
     return np.where((tn <= tf) & (t > EPS_T), t, np.inf)
 
 
-def _hit_cylinder(ol: np.ndarray, dl: np.ndarray, r: float, h: float) -> np.ndarray:
-    ox, oy, oz = ol[:, 0], ol[:, 1], ol[:, 2]
-    dx, dy, dz = dl[:, 0], dl[:, 1], dl[:, 2]
+def _hit_cylinder(o: list, d: list, r: float, h: float) -> np.ndarray:
+    ox, oy, oz = o
+    dx, dy, dz = d
     a = dx * dx + dy * dy
     b = ox * dx + oy * dy
     c = ox * ox + oy * oy - r * r
@@ -129,7 +146,7 @@ def _hit_cylinder(ol: np.ndarray, dl: np.ndarray, r: float, h: float) -> np.ndar
     ok = (disc >= 0.0) & (a > 0.0)
     sq = np.sqrt(np.where(ok, disc, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
-        best = np.full(ol.shape[0], np.inf)
+        best = np.full(dx.shape, np.inf)
         for ts in ((-b - sq) / a, (-b + sq) / a):  # side wall, both roots (inner root matters from inside)
             z = oz + ts * dz
             good = ok & (ts > EPS_T) & (np.abs(z) <= h)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.synth.geometry import Primitive, SceneGeometry, intersect, local_normal, to_local
+from pipeline.synth.geometry import Primitive, SceneGeometry, intersect, local_normal, rowmul
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,7 +71,7 @@ def camera_rays(cam: SynthCamera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     y = (v[:, None] - K[1, 2]) / K[1, 1]  # [H, 1]
     dc = np.stack(np.broadcast_arrays(x, y, np.ones((H, W))), axis=-1)  # [H, W, 3]
     n = np.linalg.norm(dc, axis=-1)  # [H, W]
-    dw = (dc / n[..., None]) @ cam.w2c[:3, :3]  # rows: R^T d  -> [H, W, 3]
+    dw = rowmul(dc / n[..., None], cam.w2c[:3, :3])  # rows: R^T d  -> [H, W, 3]
     return cam.center, dw, 1.0 / n
 
 
@@ -119,7 +119,7 @@ def _noise(q: np.ndarray, scale: float, seed: int) -> np.ndarray:
     w = rng.normal(size=(6, 3))
     w = w / np.linalg.norm(w, axis=1, keepdims=True) * rng.uniform(0.6, 1.6, size=(6, 1)) * (2 * np.pi / scale)
     ph = rng.uniform(0, 2 * np.pi, size=6)
-    return np.sin(q @ w.T + ph).mean(axis=1) * 1.6  # [N]
+    return np.sin(rowmul(q, w.T) + ph).mean(axis=1) * 1.6  # [N]
 
 
 def albedo(prim: Primitive, q: np.ndarray, nl: np.ndarray) -> np.ndarray:
@@ -149,13 +149,14 @@ def albedo(prim: Primitive, q: np.ndarray, nl: np.ndarray) -> np.ndarray:
 def shade(scene: SceneGeometry, prim: Primitive, q: np.ndarray) -> np.ndarray:
     """Lit colour [N, 3] in 0..1 of local surface points q [N, 3] of prim (two directional lights + ambient)."""
     nl = local_normal(prim, q)  # [N, 3]
-    nw = nl @ prim.R.T  # [N, 3] world normals
+    nw = rowmul(nl, prim.R.T)  # [N, 3] world normals
     l1 = np.asarray(scene.light_dir, dtype=np.float64)
     l1 = l1 / np.linalg.norm(l1)
     l2 = np.array([-l1[0], -l1[1], 0.4])
     l2 = l2 / np.linalg.norm(l2)
     a = scene.ambient
-    lum = a + (1.0 - a) * np.maximum(nw @ l1, 0.0) * 0.85 + 0.25 * np.maximum(nw @ l2, 0.0)
+    lum = a + (1.0 - a) * np.maximum(rowmul(nw, l1[:, None])[:, 0], 0.0) * 0.85 \
+        + 0.25 * np.maximum(rowmul(nw, l2[:, None])[:, 0], 0.0)
     return np.clip(albedo(prim, q, nl) * lum[:, None], 0.0, 1.0)
 
 
@@ -177,7 +178,7 @@ def render_hits(scene: SceneGeometry, cam: SynthCamera, hits: Hits) -> tuple[np.
         idx = order[bounds[k + 1]:bounds[k + 2]]
         if len(idx) == 0:
             continue
-        q = (flat_pts[idx] - prim.c) @ prim.R  # [n, 3] local hit points
+        q = rowmul(flat_pts[idx] - prim.c, prim.R)  # [n, 3] local hit points
         flat_rgb[idx] = shade(scene, prim, q)
         flat_ids[idx] = prim.object_id
     return to_uint8(rgb), ids

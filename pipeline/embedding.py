@@ -1,0 +1,99 @@
+"""One 512-D language feature per mask (OpenCLIP crops or the oracle), batched across masks and views, resumable.
+
+`make_text_encoder` is the one place a text query gets embedded, so queries and mask features always come from
+the same model (the oracle's name embedding, or the same OpenCLIP checkpoint).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline import maskpack
+from pipeline.encoders.base import LevelMasks
+from pipeline.errors import InputError, ParamError
+from pipeline.progress import Progress, log
+from pipeline.resume import ItemCheckpoints
+
+
+@dataclass(frozen=True)
+class EmbedConfig:
+    """`embed` namespace."""
+
+    backend: Literal["open_clip", "oracle"] = "open_clip"
+    model: str = "ViT-B-16"
+    pretrained: str = "laion2b_s34b_b88k"  # a tag in the local open_clip/HF cache, or a checkpoint file path
+    batch_size: int = 256
+    oracle_dim: int = 512
+    oracle_noise: float = 0.0  # per-view noise of the oracle features (imitates CLIP's view inconsistency)
+
+    def validate(self) -> None:
+        if self.batch_size < 1:
+            raise ParamError("batch_size: must be >= 1")
+        if self.oracle_noise < 0:
+            raise ParamError("oracle_noise: must be >= 0")
+
+
+def make_text_encoder(cfg: EmbedConfig, seed: int, device):
+    if cfg.backend == "oracle":
+        from pipeline.encoders.oracle import OracleText
+
+        return OracleText(dim=cfg.oracle_dim, seed=seed)
+    from pipeline.encoders.clip import OpenClipEncoder
+
+    return OpenClipEncoder(cfg.model, cfg.pretrained, device=device, batch_size=cfg.batch_size)
+
+
+def make_mask_embedder(cfg: EmbedConfig, scene_dir: Path, seed: int, device):
+    if cfg.backend == "oracle":
+        from pipeline.encoders.oracle import OracleImage, OracleText
+
+        path = scene_dir / "oracle" / "objects.json"
+        if not path.is_file():
+            raise InputError(f"{path}: not found (the oracle embed backend needs the scene's object names)")
+        return OracleImage(path, text=OracleText(dim=cfg.oracle_dim, seed=seed), noise_std=cfg.oracle_noise,
+                           seed=seed)
+    return make_text_encoder(cfg, seed, device)
+
+
+def view_levels(masks_store, v: int, hw: tuple[int, int]) -> list[LevelMasks]:
+    """Rebuild view v's LevelMasks (full masks, boxes, scores, oracle object ids) from masks.zarr arrays."""
+    counts, offsets = masks_store["counts"], masks_store["offsets"]
+    out = []
+    for li in range(counts.shape[1]):
+        a, n = int(offsets[v, li]), int(counts[v, li])
+        rows = slice(a, a + n)
+        m = maskpack.unpack(masks_store["bits"], masks_store["bit_offset"][rows], masks_store["crop"][rows], hw)
+        obj = masks_store["object"][rows] if "object" in masks_store else None
+        out.append(LevelMasks(m, masks_store["boxes"][rows], masks_store["scores"][rows], obj))
+    return out
+
+
+def embed_views(images, masks_store, embedder, ckpt: ItemCheckpoints, dim: int) -> tuple[np.ndarray, int]:
+    """Features [M, dim] in masks.zarr row order; views already checkpointed are not embedded again."""
+    V, hw = images.shape[0], tuple(images.shape[1:3])
+    done = 0
+    if ckpt.resumed:
+        log(f"[embed] resuming: {ckpt.resumed}/{V} views already done")
+    todo = [v for v in range(V) if not ckpt.done(v)]
+    with Progress(V, "embed", unit="views") as prog:
+        prog.update(V - len(todo))
+        for v in todo:
+            img = np.asarray(images[v])
+            levels = view_levels(masks_store, v, hw)
+            if hasattr(embedder, "embed_many"):  # crops of all levels share full batches
+                feats = list(embedder.embed_many((img, lm) for lm in levels))
+            else:
+                feats = [embedder.embed_masks(img, lm, v) for lm in levels]
+            f = np.concatenate(feats) if feats else np.zeros((0, dim), np.float32)
+            ckpt.save(v, features=f.astype(np.float32))
+            done += 1
+            prog.update(1)
+    out = [ckpt.load(v)["features"] for v in range(V)]
+    feats = np.concatenate(out) if out else np.zeros((0, dim), np.float32)
+    if not np.isfinite(feats).all():
+        raise InputError(f"embed: {int((~np.isfinite(feats).all(1)).sum())} feature rows are not finite")
+    return feats.reshape(-1, dim), done

@@ -1,0 +1,217 @@
+"""Text queries against a trained scene: 2D relevancy maps, 3D Gaussian selection, point classes.
+
+Fast path (default for codebook attention): relevancy only needs dot products of the *unit* language feature with
+the texts, and with L_hat = A V those are A (V t) / sqrt(A G A^T) (see models/attention.FoldedAttention), so a
+query costs one [d, Nc] matmul + softmax + [Nc, T] and [Nc, Nc] matmuls per pixel/Gaussian and never builds the
+512-D features. The direct path (fast=False; and always for the MLP decoder) decodes the 512-D unit features and
+calls pipeline.relevance.relevancy on them; the tests check the two agree.
+
+3D (paper §3.3: attention commutes with rasterization): a Gaussian's language feature is the attention applied to
+its own LD feature m_i, so querying Gaussians is the same computation over [N, d] instead of [H, W, d].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from pipeline.errors import ParamError
+from pipeline.models.attention import CodebookAttention, Decoder, FoldedAttention
+from pipeline.relevance import relevancy
+
+CHUNK = 1 << 20  # rows per step: bounds the [rows, Nc] / [rows, D] temporaries
+
+
+# ------------------------------------------------------------------------------------------ features
+@torch.no_grad()
+def language_features(ld: Tensor, module: Decoder, fast: bool = True, chunk: int = CHUNK) -> Tensor:
+    """Unit language features [..., D] of LD features ld [..., d] (pixels or Gaussians).
+
+    fast: FoldedAttention (fp16 on CUDA); returns that dtype. Otherwise the module's own fp32 forward.
+    """
+    flat = ld.reshape(-1, ld.shape[-1])                                            # [P, d]
+    if fast and isinstance(module, CodebookAttention):
+        fa = FoldedAttention(module)
+        parts = [fa.features(flat[a:a + chunk]) for a in range(0, flat.shape[0], chunk)]
+    else:
+        parts = [F.normalize(module(flat[a:a + chunk].float())[0], dim=-1) for a in range(0, flat.shape[0], chunk)]
+    return torch.cat(parts).reshape(*ld.shape[:-1], -1)                             # [..., D]
+
+
+@torch.no_grad()
+def text_scores(ld: Tensor, module: Decoder, text: Tensor, fast: bool = True, chunk: int = CHUNK) -> Tensor:
+    """cos(unit language feature, text) for unit text [T, D]: ld [..., d] -> [..., T] float32."""
+    flat = ld.reshape(-1, ld.shape[-1])                                            # [P, d]
+    if fast and isinstance(module, CodebookAttention):
+        fa = FoldedAttention(module)
+        table = fa.text_table(text)                                                 # [Nc, T]
+        parts = [fa.scores(flat[a:a + chunk], table).float() for a in range(0, flat.shape[0], chunk)]
+    else:
+        t = text.to(flat.device, torch.float32)
+        parts = [language_features(flat[a:a + chunk], module, fast=False) @ t.T
+                 for a in range(0, flat.shape[0], chunk)]
+    return torch.cat(parts).reshape(*ld.shape[:-1], text.shape[0])                  # [..., T]
+
+
+def relevancy_from_scores(s_pos: Tensor, s_neg: Tensor, temperature: float = 10.0) -> Tensor:
+    """LERF relevancy from precomputed text scores s_pos [..., Q], s_neg [..., J] -> [..., Q].
+
+    Feeds the scores to pipeline.relevance.relevancy as 'features' against one-hot 'texts' (a dot product with a
+    one-hot vector is exact), so the one shared formula is used and not copied here.
+    """
+    q, j = s_pos.shape[-1], s_neg.shape[-1]
+    s = torch.cat([s_pos, s_neg], dim=-1).float()                                   # [..., Q+J]
+    eye = torch.eye(q + j, device=s.device)                                         # [Q+J, Q+J]
+    return relevancy(s, eye[:q], eye[q:], temperature)
+
+
+def _relevancy(x: Tensor, module: Decoder, pos: Tensor, neg: Tensor, temperature: float, fast: bool) -> Tensor:
+    """x [..., d] -> [..., Q] float32."""
+    if fast and isinstance(module, CodebookAttention):
+        s = text_scores(x, module, torch.cat([pos, neg]), fast=True)               # [..., Q+J]
+        return relevancy_from_scores(s[..., :pos.shape[0]], s[..., pos.shape[0]:], temperature)
+    dev = x.device
+    return relevancy(language_features(x, module, fast=False), pos.to(dev).float(), neg.to(dev).float(),
+                     temperature)
+
+
+def relevancy_maps(ld_levels: Tensor, modules: list[Decoder], pos_text: Tensor, neg_text: Tensor,
+                   temperature: float = 10.0, fast: bool = True) -> Tensor:
+    """2D: rendered LD maps ld_levels [L, H, W, d], one decoder per level -> relevancy [L, Q, H, W] float32."""
+    if ld_levels.shape[0] != len(modules):
+        raise ValueError(f"{ld_levels.shape[0]} LD levels but {len(modules)} decoders")
+    return torch.stack([_relevancy(ld_levels[i], mod, pos_text, neg_text, temperature, fast).permute(2, 0, 1)
+                        for i, mod in enumerate(modules)])                          # [L, Q, H, W]
+
+
+def gaussian_relevancy(m_levels: Tensor, modules: list[Decoder], pos_text: Tensor, neg_text: Tensor,
+                       temperature: float = 10.0, fast: bool = True) -> Tensor:
+    """3D: per-Gaussian LD features m_levels [L, N, d] -> per-Gaussian relevancy [L, N, Q] float32."""
+    if m_levels.shape[0] != len(modules):
+        raise ValueError(f"{m_levels.shape[0]} LD levels but {len(modules)} decoders")
+    return torch.stack([_relevancy(m_levels[i], mod, pos_text, neg_text, temperature, fast)
+                        for i, mod in enumerate(modules)])                          # [L, N, Q]
+
+
+@torch.no_grad()
+def classify_gaussians(m: Tensor, module: Decoder, class_text: Tensor, fast: bool = True) -> Tensor:
+    """Point benchmark: class of each Gaussian = argmax cosine of its language feature with the class texts.
+
+    m [N, d], class_text [K, D] unit -> int64 [N] in [0, K) (no negatives, no background; OpenGaussian §2.5).
+    """
+    return text_scores(m, module, class_text, fast=fast).argmax(dim=-1)
+
+
+# ------------------------------------------------------------------------------------------ 3D selection
+@dataclass(frozen=True)
+class Selection3DConfig:
+    """Which Gaussians answer a text query (VALA's LERF-3D rule plus an absolute guard).
+
+    Per query: level = the level whose (opacity-filtered) Gaussians reach the largest relevancy (or the fixed
+    `level`); on that level u = min-max normalised relevancy over the candidate Gaussians and a Gaussian is
+    selected iff clip(2u - 1, 0, 1) > tau AND raw relevancy > min_relevancy (so a query that matches nothing --
+    every relevancy <= 0.5, i.e. no Gaussian prefers the text over a negative -- selects nothing) AND opacity >
+    min_opacity. Candidates are the Gaussians passing the opacity filter. VALA's kNN smoothing of relevancy is not
+    applied.
+    """
+
+    tau: float = 0.6                      # VALA scripts/eval_lerf_ovs_3d.sh
+    min_relevancy: float | None = 0.5     # None: no absolute guard (pure VALA rule)
+    min_opacity: float | None = None      # e.g. 0.1 (a Dr.Splat fork); None: all Gaussians are candidates
+    level: int | None = None              # None: per query, the level with the largest max relevancy
+
+    def validate(self) -> None:
+        if not 0.0 <= self.tau < 1.0:
+            raise ParamError(f"tau: must be in [0, 1), got {self.tau}")
+        if self.min_relevancy is not None and not 0.0 <= self.min_relevancy < 1.0:
+            raise ParamError(f"min_relevancy: must be in [0, 1) or null, got {self.min_relevancy}")
+        if self.min_opacity is not None and not 0.0 <= self.min_opacity < 1.0:
+            raise ParamError(f"min_opacity: must be in [0, 1) or null, got {self.min_opacity}")
+        if self.level is not None and self.level < 0:
+            raise ParamError(f"level: must be >= 0 or null, got {self.level}")
+
+
+@dataclass(frozen=True)
+class Selection3D:
+    selected: Tensor        # bool [Q, N]
+    level: Tensor           # int64 [Q] level used per query
+    max_relevancy: Tensor   # float32 [Q] largest candidate relevancy on that level
+
+
+@torch.no_grad()
+def select_gaussians(rel: Tensor, cfg: Selection3DConfig, opacities: Tensor | None = None) -> Selection3D:
+    """rel [L, N, Q] (gaussian_relevancy), opacities [N] in [0, 1] (needed iff cfg.min_opacity) -> Selection3D."""
+    cfg.validate()
+    L, N, Q = rel.shape
+    cand = torch.ones(N, dtype=torch.bool, device=rel.device)                       # [N]
+    if cfg.min_opacity is not None:
+        if opacities is None:
+            raise ValueError("Selection3DConfig.min_opacity is set but no opacities were given")
+        cand = opacities.reshape(N).to(rel.device) > cfg.min_opacity
+    neg_inf = torch.tensor(float("-inf"), device=rel.device)
+    r_c = torch.where(cand[None, :, None], rel, neg_inf)                           # [L, N, Q]
+    mx_lq = r_c.amax(dim=1)                                                         # [L, Q]
+    if cfg.level is not None:
+        if cfg.level >= L:
+            raise ValueError(f"Selection3DConfig.level {cfg.level} but only {L} levels")
+        level = torch.full((Q,), cfg.level, dtype=torch.int64, device=rel.device)
+    else:
+        level = mx_lq.argmax(dim=0)                                                 # [Q] first max on ties
+    r = rel.permute(2, 0, 1)[torch.arange(Q, device=rel.device), level]            # [Q, N]
+    mx = torch.where(cand[None], r, neg_inf).amax(dim=1, keepdim=True)             # [Q, 1]
+    mn = torch.where(cand[None], r, -neg_inf).amin(dim=1, keepdim=True)            # [Q, 1]
+    u = (r - mn) / (mx + 1e-9 - mn)                                                 # [Q, N]
+    sel = ((2.0 * u - 1.0).clamp(0.0, 1.0) > cfg.tau) & cand[None]
+    if cfg.min_relevancy is not None:
+        sel &= r > cfg.min_relevancy
+    if not bool(cand.any()):
+        sel = torch.zeros_like(sel)
+    return Selection3D(sel, level, mx.squeeze(1).float())
+
+
+# ------------------------------------------------------------------------------------------ rendering
+@torch.no_grad()
+def render_selection_mask(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, selected: Tensor,
+                          viewmat: Tensor, K: Tensor, width: int, height: int, alpha_thresh: float = 0.7,
+                          backend: str = "auto") -> Tensor:
+    """Accumulated alpha of ONLY the selected Gaussians (their own opacity) > alpha_thresh -> bool [H, W].
+
+    OpenGaussian uses 0.7; VALA's PNG > 10 test is ~0.041. Nothing selected -> all False (no render).
+    """
+    from pipeline.render import rasterize
+
+    idx = selected.reshape(-1).nonzero().squeeze(1)                                 # [n]
+    if idx.numel() == 0:
+        return torch.zeros(height, width, dtype=torch.bool, device=means.device)
+    colors = torch.ones(idx.numel(), 1, dtype=means.dtype, device=means.device)     # [n, 1] (unused)
+    _, alpha, _ = rasterize(means[idx], quats[idx], scales[idx], opacities[idx], colors, viewmat[None], K[None],
+                            width, height, backend=backend)                         # alpha [1, H, W, 1]
+    return alpha[0, :, :, 0] > alpha_thresh
+
+
+@torch.no_grad()
+def commutation_check(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, m: Tensor,
+                      module: CodebookAttention, viewmat: Tensor, K: Tensor, width: int, height: int,
+                      channel_chunk: int = 64, min_alpha: float = 0.5, backend: str = "auto") -> float:
+    """Mean cosine, over pixels with accumulated alpha > min_alpha, between
+    (a) attention applied to the rendered LD map  Attn(sum_i w_i m_i), and
+    (b) the rendering of per-Gaussian attended features  sum_i w_i Attn(m_i)  (D channels, channel_chunk at a time).
+    1 when attention is linear on the blended m or one Gaussian dominates each pixel. opacities: the ones the LD
+    features are rendered with (stage 1's semantic opacity). Returns nan when no pixel passes min_alpha.
+    """
+    from pipeline.render import rasterize
+
+    vm, Ks = viewmat[None], K[None]
+    ld, alpha, _ = rasterize(means, quats, scales, opacities, m, vm, Ks, width, height, backend=backend)
+    l2d, _ = module(ld[0])                                                          # [H, W, D]
+    lg, _ = module(m)                                                               # [N, D]
+    parts = [rasterize(means, quats, scales, opacities, lg[:, c:c + channel_chunk].contiguous(), vm, Ks, width,
+                       height, backend=backend)[0][0] for c in range(0, lg.shape[1], channel_chunk)]
+    l3d = torch.cat(parts, dim=-1)                                                  # [H, W, D]
+    keep = alpha[0, :, :, 0] > min_alpha                                            # [H, W]
+    if not bool(keep.any()):
+        return float("nan")
+    return float(F.cosine_similarity(l2d[keep], l3d[keep], dim=-1).mean())

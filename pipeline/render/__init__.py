@@ -1,0 +1,72 @@
+"""One `rasterize()` with gsplat's signature and two backends: gsplat (CUDA) and our own PyTorch (anywhere).
+
+backend="auto" picks gsplat for CUDA tensors and torch otherwise; "torch" also runs on CUDA (the GPU
+tests use it as the reference gsplat is compared with). Both follow gsplat 1.5.3's classic pinhole
+semantics; `info` has what gsplat's DefaultStrategy reads ("means2d" [C, N, 2] with .grad after
+backward once retain_grad() was called, "radii" int32 [C, N, 2], "width", "height", "n_cameras",
+"gaussian_ids" None).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from torch import Tensor
+
+from pipeline.errors import ParamError
+from pipeline.render.inputs import check_inputs, per_camera_colors
+from pipeline.render.projection import project_gaussians
+
+RenderBackend = Literal["auto", "gsplat", "torch"]
+
+__all__ = ["RenderBackend", "rasterize"]
+
+
+def rasterize(
+    means: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4] wxyz, any norm
+    scales: Tensor,  # [N, 3] activated (> 0)
+    opacities: Tensor,  # [N] in [0, 1]
+    colors: Tensor,  # [N, D], or SH coefficients [N, K, 3] when sh_degree is not None
+    viewmats: Tensor,  # [C, 4, 4] world-to-camera
+    Ks: Tensor,  # [C, 3, 3]
+    width: int,
+    height: int,
+    *,
+    sh_degree: int | None = None,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    radius_clip: float = 0.0,
+    backgrounds: Tensor | None = None,  # [C, D]
+    backend: RenderBackend = "auto",
+    absgrad: bool = False,
+) -> tuple[Tensor, Tensor, dict]:
+    """Render C views -> (colours [C, H, W, D], alphas [C, H, W, 1], info dict as gsplat's, not packed)."""
+    if backend not in ("auto", "gsplat", "torch"):
+        raise ParamError(f"render backend must be 'auto', 'gsplat' or 'torch', got {backend!r}")
+    check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, backgrounds)
+    chosen = ("gsplat" if means.is_cuda else "torch") if backend == "auto" else backend
+    if chosen == "gsplat" and means.shape[0] > 0:
+        from pipeline.render.gsplat_backend import rasterize_gsplat
+
+        return rasterize_gsplat(
+            means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+            sh_degree=sh_degree, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
+            radius_clip=radius_clip, backgrounds=backgrounds, absgrad=absgrad,
+        )  # fmt: skip
+    if chosen == "gsplat" and not means.is_cuda:
+        raise ParamError("render backend 'gsplat' needs CUDA tensors (gsplat has no CPU path); use 'torch' or 'auto'")
+    # torch backend (also the N = 0 case of gsplat, which has nothing to launch)
+    from pipeline.render.torch_backend import rasterize_torch
+
+    proj = project_gaussians(
+        means, quats, scales, opacities, viewmats, Ks, width, height,
+        eps2d=eps2d, near_plane=near_plane, far_plane=far_plane, radius_clip=radius_clip,
+    )  # fmt: skip
+    cols = per_camera_colors(means, colors, viewmats, sh_degree, proj.valid)  # [C, N, D]
+    return rasterize_torch(
+        means, quats, scales, opacities, cols, viewmats, Ks, width, height,
+        near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, radius_clip=radius_clip,
+        backgrounds=backgrounds, absgrad=absgrad, proj=proj,
+    )  # fmt: skip

@@ -1,0 +1,119 @@
+"""Byte-deterministic writers (Pillow PNG/JPEG with fixed settings, JSON, binary PLY) and the atomic output dir."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+PNG_LEVEL = 6
+
+
+@contextmanager
+def atomic_dir(out_dir: Path) -> Iterator[Path]:
+    """Yield a fresh temporary sibling of out_dir; on success it replaces out_dir, on any error it is deleted.
+
+    An interrupted run therefore leaves either the old out_dir or nothing, never a half-written scene.
+    """
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out_dir.exists() or out_dir.is_symlink():
+        old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
+        os.rename(out_dir, old / "x")
+    os.rename(tmp, out_dir)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def write_png(path: Path, arr: np.ndarray) -> None:
+    """uint8 [H, W, 3] RGB or uint16 [H, W] grey (16-bit PNG), zlib level fixed, no metadata."""
+    if arr.dtype == np.uint16 and arr.ndim == 2:
+        im = Image.fromarray(np.ascontiguousarray(arr))  # mode I;16
+    elif arr.dtype == np.uint8 and arr.ndim == 3 and arr.shape[2] == 3:
+        im = Image.fromarray(np.ascontiguousarray(arr))
+    else:
+        raise ValueError(f"write_png: unsupported array {arr.dtype} {arr.shape}")
+    im.save(path, format="PNG", compress_level=PNG_LEVEL, optimize=False)
+
+
+def write_jpg(path: Path, rgb: np.ndarray, quality: int) -> None:
+    Image.fromarray(np.ascontiguousarray(rgb)).save(path, format="JPEG", quality=quality, subsampling=0,
+                                                   optimize=False)
+
+
+def write_json(path: Path, obj: object, indent: int | None = 1) -> None:
+    Path(path).write_text(json.dumps(obj, indent=indent) + "\n", encoding="utf-8")
+
+
+def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray | None = None) -> None:
+    """binary_little_endian PLY. vertices: a structured array (field order = property order), faces [F, 3] int."""
+    types = {"f4": "float", "f8": "double", "u1": "uchar", "i1": "char", "u2": "ushort", "i2": "short",
+             "u4": "uint", "i4": "int"}
+    lines = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}"]
+    for name in vertices.dtype.names or ():
+        lines.append(f"property {types[vertices.dtype[name].str[1:]]} {name}")
+    if faces is not None:
+        lines += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    lines.append("end_header")
+    with open(path, "wb") as f:
+        f.write(("\n".join(lines) + "\n").encode("ascii"))
+        f.write(vertices.astype(vertices.dtype.newbyteorder("<")).tobytes())
+        if faces is not None:
+            fr = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+            fr["n"] = 3
+            fr["v"] = faces
+            f.write(fr.tobytes())
+
+
+def read_ply(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """Minimal binary_little_endian reader for what write_ply writes (and ScanNet's vh_clean_2 files)."""
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "char": "i1", "ushort": "<u2", "short": "<i2",
+             "uint": "<u4", "int": "<i4", "float32": "<f4", "uint8": "u1", "int32": "<i4", "uint16": "<u2"}
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise ValueError(f"{path}: only binary_little_endian PLY is supported")
+    elems: list[tuple[str, int, list[tuple[str, str]]]] = []
+    for ln in header:
+        p = ln.split()
+        if p[0] == "element":
+            elems.append((p[1], int(p[2]), []))
+        elif p[0] == "property":
+            elems[-1][2].append((p[-1], " ".join(p[1:-1])))
+    off = end
+    vert, faces = {}, None
+    for name, n, props in elems:
+        if name == "vertex":
+            dt = np.dtype([(pn, types[pt]) for pn, pt in props])
+            arr = np.frombuffer(data, dtype=dt, count=n, offset=off)
+            off += n * dt.itemsize
+            vert = {k: arr[k].copy() for k in dt.names}
+        elif name == "face":
+            (pn, pt), = props
+            _, cnt, idx = pt.split()
+            if cnt != "uchar" or idx not in ("int", "int32", "uint"):
+                raise ValueError(f"{path}: unsupported face list type {pt}")
+            dt = np.dtype([("n", "u1"), ("v", types[idx], (3,))])
+            arr = np.frombuffer(data, dtype=dt, count=n, offset=off)
+            if n and (arr["n"] != 3).any():
+                raise ValueError(f"{path}: only triangle faces are supported")
+            off += n * dt.itemsize
+            faces = arr["v"].astype(np.int64)
+        else:
+            raise ValueError(f"{path}: unsupported element {name}")
+    return vert, faces

@@ -1,0 +1,135 @@
+"""Rendering helpers shared by stage-1 training, its evaluation, stage 2 and the queries.
+
+`gaussians` is anything mapping the GAUSSIAN_KEYS to raw tensors (the training ParameterDict, or one rebuilt
+by `load_stage1_model` from the stored arrays).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from pipeline.losses import psnr, ssim
+from pipeline.models.field import GaussianFeatureField
+from pipeline.models.gaussians import gaussians_from_numpy
+from pipeline.render import rasterize
+
+
+def sh_degree_of(gaussians: Mapping[str, Tensor]) -> int:
+    """SH degree implied by the coefficient count: K = 1 + shN rows = (degree + 1)^2."""
+    return int(round(math.sqrt(1 + gaussians["shN"].shape[1]))) - 1
+
+
+def render_rgb(gaussians: Mapping[str, Tensor], Ks: Tensor, w2c: Tensor, width: int, height: int,
+               sh_degree: int | None = None, *, near_plane: float = 0.01, far_plane: float = 1e10,
+               backend: str = "auto", absgrad: bool = False) -> tuple[Tensor, dict]:
+    """RGB of C views -> ([C, H, W, 3], rasterizer info). Black background, as in training."""
+    g = gaussians
+    deg = sh_degree_of(g) if sh_degree is None else sh_degree
+    img, _, info = rasterize(
+        g["means"], g["quats"], torch.exp(g["scales"]), torch.sigmoid(g["opacities"]),
+        torch.cat([g["sh0"], g["shN"]], 1), w2c, Ks, width, height, sh_degree=deg,
+        near_plane=near_plane, far_plane=far_plane, backend=backend, absgrad=absgrad,
+    )  # fmt: skip
+    return img, info
+
+
+def render_features(gaussians: Mapping[str, Tensor], feats: Tensor, Ks: Tensor, w2c: Tensor, width: int,
+                    height: int, *, near_plane: float = 0.01, far_plane: float = 1e10,
+                    backend: str = "auto") -> Tensor:
+    """Rasterize per-Gaussian features [N, D] with the *semantic* opacity, black background -> [C, H, W, D]."""
+    g = gaussians
+    out, _, _ = rasterize(
+        g["means"], g["quats"], torch.exp(g["scales"]), torch.sigmoid(g["sem_opacities"]), feats, w2c, Ks,
+        width, height, near_plane=near_plane, far_plane=far_plane,
+        backgrounds=feats.new_zeros(len(w2c), feats.shape[1]), backend=backend,
+    )  # fmt: skip
+    return out
+
+
+def field_context(device: torch.device, bf16: bool):
+    """bf16 autocast for the field MLP on CUDA (the MLP over all N is a large part of the joint step)."""
+    if device.type == "cuda" and bf16:
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField, Ks: Tensor, w2c: Tensor,
+              width: int, height: int, level: int, *, near_plane: float = 0.01, far_plane: float = 1e10,
+              backend: str = "auto", bf16: bool = False) -> Tensor:
+    """The rendered LD map M_hat of one level (index into the trained levels) for C views -> [C, H, W, d].
+
+    Gradients flow if the caller has them enabled (wrap in torch.no_grad() for inference)."""
+    with field_context(gaussians["means"].device, bf16):
+        m = field(gaussians["means"], gaussians["sh0"], level)  # [N, d]
+    return render_features(gaussians, m.float(), Ks, w2c, width, height, near_plane=near_plane,
+                           far_plane=far_plane, backend=backend)
+
+
+@torch.no_grad()
+def gaussian_ld_features(gaussians: Mapping[str, Tensor], field: GaussianFeatureField,
+                         chunk: int = 1 << 18) -> Tensor:
+    """m_i for every Gaussian and every level -> [N, L, d] float32 (chunked over N to bound memory)."""
+    means, sh0 = gaussians["means"], gaussians["sh0"]
+    parts = [field(means[i:i + chunk], sh0[i:i + chunk]).float() for i in range(0, len(means), chunk)]
+    if not parts:
+        return means.new_zeros(0, field.n_levels, field.dim)
+    return torch.cat(parts, 0)
+
+
+def load_stage1_model(gaussians: Mapping[str, np.ndarray], field_state: Mapping[str, np.ndarray],
+                      device: torch.device | str = "cpu",
+                      source: str = "stage1") -> tuple[torch.nn.ParameterDict, GaussianFeatureField]:
+    """Rebuild (Gaussians, field) from a Stage1Result's arrays (or the stored copies), in eval mode."""
+    g = gaussians_from_numpy(dict(gaussians), device=device, source=source)
+    for p in g.values():
+        p.requires_grad_(False)
+    f = GaussianFeatureField.from_arrays(field_state, device=device, source=source).eval()
+    return g, f
+
+
+@torch.no_grad()
+def evaluate_views(gaussians: Mapping[str, Tensor], field: GaussianFeatureField, images: Tensor, Ks: Tensor,
+                   w2c: Tensor, ld_index: Tensor, codes: Tensor, views: np.ndarray, levels: Sequence[str], *,
+                   near_plane: float = 0.01, far_plane: float = 1e10, backend: str = "auto",
+                   bf16: bool = False) -> dict[str, float]:
+    """Eval metrics over `views`: mean per-view PSNR and SSIM ("valid" windows, as torchmetrics), and the LD
+    cosine on pixels with a mask, pooled over all eval pixels, per level (`ld_cos_<level>`) and their mean
+    over the levels that have any mask (`ld_cos`)."""
+    H, W = images.shape[1:3]
+    ps, ss = [], []
+    cos_sum = [0.0] * len(levels)
+    cos_n = [0] * len(levels)
+    for v in views.tolist():
+        sl = slice(v, v + 1)
+        gt = images[sl].float() / 255.0  # [1, H, W, 3]
+        img, _ = render_rgb(gaussians, Ks[sl], w2c[sl], W, H, near_plane=near_plane, far_plane=far_plane,
+                            backend=backend)
+        img = img.clamp(0, 1)
+        ps.append(psnr(img, gt).item())
+        ss.append(ssim(img, gt, padding="valid").item())
+        for li in range(len(levels)):
+            idx = ld_index[v, li].long()  # [H, W]
+            valid = idx >= 0
+            if not bool(valid.any()):
+                continue
+            pred = render_ld(gaussians, field, Ks[sl], w2c[sl], W, H, li, near_plane=near_plane,
+                             far_plane=far_plane, backend=backend, bf16=bf16)[0]  # [H, W, d]
+            cos = torch.nn.functional.cosine_similarity(pred[valid], codes[idx[valid]], dim=-1, eps=1e-8)
+            cos_sum[li] += float(cos.sum())
+            cos_n[li] += int(valid.sum())
+    out = {"psnr": float(np.mean(ps)) if ps else float("nan"), "ssim": float(np.mean(ss)) if ss else float("nan"),
+           "n_views": float(len(views))}
+    per = []
+    for li, name in enumerate(levels):
+        c = cos_sum[li] / cos_n[li] if cos_n[li] else float("nan")
+        out[f"ld_cos_{name}"] = c
+        if cos_n[li]:
+            per.append(c)
+    out["ld_cos"] = float(np.mean(per)) if per else float("nan")
+    return out

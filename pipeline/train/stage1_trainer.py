@@ -1,0 +1,230 @@
+"""The stage-1 optimisation state and one training iteration (the loop, checkpoints and eval live in stage1.py).
+
+Iteration `step` (0-based), following gsplat's simple_trainer:
+  1. the batch: `batch_size` training views from a seeded per-epoch permutation (a pure function of
+     (seed, step), so a resumed run sees the same views);
+  2. RGB render with SH degree min(step // sh_degree_interval, sh_degree); L_pho = 0.8 L1 + 0.2 D-SSIM;
+  3. from `feature_start` on: the field predicts m_i for ONE level (chosen per step from (seed, step)), which is
+     rasterized with sigmoid(sem_opacities) on a black background. One level per step keeps the second
+     rasterization at d channels (the render cost grows with channels, see reference/gpu_floors.md) while
+     every level is still trained in expectation. L_LD against codes[ld_index[view, level]] on pixels that
+     have a mask; loss = L_pho + lambda_LD L_LD;
+  4. backward, Adam steps (one optimizer per Gaussian tensor, as DefaultStrategy requires), means lr decay,
+     then densification until `densify_until` (duplicate/split/prune/reset act on every tensor of the
+     ParameterDict, sem_opacities included, and on their Adam moments).
+Non-finite losses raise TrainingError naming the iteration and the term. On CPU that is checked every step;
+on CUDA the first bad iteration is recorded in device tensors and checked at log/checkpoint steps, so the
+loop itself never waits for the GPU (gsplat's DefaultStrategy still syncs inside its own state update).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pipeline.errors import TrainingError
+from pipeline.losses import ld_loss_terms, photometric_loss, psnr
+from pipeline.models.field import GaussianFeatureField
+from pipeline.models.gaussians import GAUSSIAN_KEYS, init_gaussians, initial_points, scene_scale_from_cameras
+from pipeline.train.stage1_config import Stage1Config, Stage1Data
+from pipeline.train.stage1_eval import render_ld, render_rgb
+from pipeline.train.stage1_strategy import make_strategy, strategy_state_from_tensors, strategy_state_to_tensors
+
+LOSS_TERMS = ("l_pho", "l_ld")
+
+
+@dataclass
+class StepStats:
+    """Losses of one iteration, as (detached) tensors; converted to floats only at log steps."""
+
+    loss: torch.Tensor
+    l_pho: torch.Tensor
+    l_ld: torch.Tensor | None
+    psnr: torch.Tensor
+    ld_cos: torch.Tensor | None
+
+
+def _lr(cfg: Stage1Config, key: str, scene_scale: float) -> float:
+    base = {"means": cfg.means_lr * scene_scale, "scales": cfg.scales_lr, "quats": cfg.quats_lr,
+            "opacities": cfg.opacities_lr, "sh0": cfg.sh0_lr, "shN": cfg.shN_lr,
+            "sem_opacities": cfg.sem_opacities_lr}[key]
+    return base * math.sqrt(cfg.batch_size)  # gsplat's batch-size scaling
+
+
+class Stage1Trainer:
+    """Gaussians + field + optimizers + densification state for one stage-1 run."""
+
+    def __init__(self, data: Stage1Data, cfg: Stage1Config, device: torch.device, backend: str = "auto"):
+        self.cfg, self.device, self.backend = cfg, torch.device(device), backend
+        self.V, self.H, self.W = data.images.shape[:3]
+        dev = self.device
+        self.images = torch.from_numpy(np.ascontiguousarray(data.images)).to(dev)  # uint8 [V, H, W, 3]
+        self.Ks = torch.as_tensor(np.asarray(data.K, np.float32)).to(dev)  # [V, 3, 3]
+        self.w2c = torch.as_tensor(np.asarray(data.w2c, np.float32)).to(dev)  # [V, 4, 4]
+        self.ld_index = torch.from_numpy(np.ascontiguousarray(data.ld_index)).to(dev)  # int32 [V, L, H, W]
+        self.codes = torch.from_numpy(np.ascontiguousarray(data.codes)).to(dev)  # [R, d]
+        self.train_idx = np.asarray(data.train_idx, np.int64)
+        self.eval_idx = np.asarray(data.eval_idx, np.int64)
+        self.scene_scale = scene_scale_from_cameras(np.asarray(data.w2c))
+        self._perms: dict[int, np.ndarray] = {}
+
+        gen = torch.Generator().manual_seed(cfg.seed)
+        near, far = (f * self.scene_scale for f in cfg.random_init_depth)
+        xyz, rgb = initial_points(data.points_xyz, data.points_rgb, data.K, data.w2c, self.W, self.H,
+                                  cfg.random_init_points, (near, far), gen)
+        self.params = init_gaussians(xyz, rgb, sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity,
+                                     init_sem_opacity=cfg.init_sem_opacity, init_scale=cfg.init_scale,
+                                     frozen_means=cfg.frozen_points, scale_fallback=0.01 * self.scene_scale,
+                                     device=dev)
+        self.field = GaussianFeatureField(cfg.pe_freqs, cfg.field_width, cfg.field_layers, len(cfg.levels),
+                                          cfg.ld_dim).to(dev)
+        self._build_optimizers()
+        self.strategy = None if cfg.frozen_points else make_strategy(cfg)
+        self.strategy_state: dict = {}
+        if self.strategy is not None:
+            self.strategy.check_sanity(self.params, self.optimizers)
+            self.strategy_state = self.strategy.initialize_state(scene_scale=self.scene_scale)
+        self.first_bad = torch.full((len(LOSS_TERMS),), -1, dtype=torch.int64, device=dev)
+
+    # ----- optimisers -----------------------------------------------------------------------------------
+    def _adam(self, params: list[torch.nn.Parameter], lr: float, name: str) -> torch.optim.Adam:
+        bs = self.cfg.batch_size
+        return torch.optim.Adam([{"params": params, "lr": lr, "name": name}], eps=1e-15 / math.sqrt(bs),
+                                betas=(1 - bs * (1 - 0.9), 1 - bs * (1 - 0.999)),
+                                fused=self.device.type == "cuda")
+
+    def _build_optimizers(self) -> None:
+        self.optimizers = {k: self._adam([self.params[k]], _lr(self.cfg, k, self.scene_scale), k)
+                           for k in GAUSSIAN_KEYS if self.params[k].requires_grad}
+        self.field_optimizer = torch.optim.Adam(self.field.parameters(), lr=self.cfg.field_lr)
+        self.scheduler = None
+        if "means" in self.optimizers:
+            gamma = self.cfg.means_lr_final ** (1.0 / self.cfg.iterations)
+            self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizers["means"], gamma=gamma)
+
+    # ----- schedules (pure functions of seed and step) ----------------------------------------------------
+    def _perm(self, epoch: int) -> np.ndarray:
+        if epoch not in self._perms:
+            if len(self._perms) > 4:
+                self._perms.clear()
+            rng = np.random.default_rng([self.cfg.seed, 7, epoch])
+            self._perms[epoch] = self.train_idx[rng.permutation(len(self.train_idx))]
+        return self._perms[epoch]
+
+    def views_for_step(self, step: int) -> np.ndarray:
+        """The batch of view indices for `step`: consecutive entries of per-epoch seeded permutations."""
+        T, B = len(self.train_idx), self.cfg.batch_size
+        pos = step * B + np.arange(B)
+        return np.array([self._perm(int(p // T))[p % T] for p in pos], np.int64)
+
+    def level_for_step(self, step: int) -> int:
+        """Index (into cfg.levels) of the level rendered at `step`."""
+        return int(np.random.default_rng([self.cfg.seed, 11, step]).integers(len(self.cfg.levels)))
+
+    # ----- one iteration ----------------------------------------------------------------------------------
+    def render_rgb(self, cams: torch.Tensor, sh_degree: int) -> tuple[torch.Tensor, dict]:
+        return render_rgb(self.params, self.Ks[cams], self.w2c[cams], self.W, self.H, sh_degree,
+                          near_plane=self.cfg.near_plane, far_plane=self.cfg.far_plane, backend=self.backend,
+                          absgrad=self.cfg.absgrad)  # [C, H, W, 3], info
+
+    def render_ld(self, cams: torch.Tensor, level: int) -> torch.Tensor:
+        return render_ld(self.params, self.field, self.Ks[cams], self.w2c[cams], self.W, self.H, level,
+                         near_plane=self.cfg.near_plane, far_plane=self.cfg.far_plane, backend=self.backend,
+                         bf16=self.cfg.field_bf16)  # [C, H, W, d]
+
+    def ld_target(self, cams: torch.Tensor, level: int) -> tuple[torch.Tensor, torch.Tensor]:
+        idx = self.ld_index[cams, level].long()  # [C, H, W]
+        valid = idx >= 0
+        return self.codes[idx.clamp_min(0)], valid  # [C, H, W, d], [C, H, W]
+
+    def _check(self, step: int, term: int, value: torch.Tensor) -> None:
+        bad = ~torch.isfinite(value)
+        if self.device.type == "cpu":
+            if bool(bad):
+                raise TrainingError(f"stage1: loss term {LOSS_TERMS[term]} is not finite ({value.item()}) "
+                                    f"at iteration {step}")
+            return
+        fb = self.first_bad[term]
+        self.first_bad[term] = torch.where(bad & (fb < 0), torch.full_like(fb, step), fb)
+
+    def raise_if_diverged(self) -> None:
+        """Raise TrainingError for the earliest recorded non-finite term (syncs; call at log/ckpt steps)."""
+        fb = self.first_bad.tolist()
+        hits = [(s, i) for i, s in enumerate(fb) if s >= 0]
+        if hits:
+            s, i = min(hits)
+            raise TrainingError(f"stage1: loss term {LOSS_TERMS[i]} is not finite at iteration {s}")
+
+    def train_step(self, step: int) -> StepStats:
+        cfg = self.cfg
+        cams = torch.as_tensor(self.views_for_step(step), device=self.device)  # [B]
+        gt = self.images[cams].float() / 255.0  # [B, H, W, 3]
+        render, info = self.render_rgb(cams, min(step // cfg.sh_degree_interval, cfg.sh_degree))
+        densify = self.strategy is not None and step < cfg.densify_until
+        if densify:
+            self.strategy.step_pre_backward(self.params, self.optimizers, self.strategy_state, step, info)
+        l_pho = photometric_loss(render, gt, cfg.ssim_lambda)
+        self._check(step, 0, l_pho)
+        loss = l_pho
+        l_ld = ld_cos = None
+        joint = step >= cfg.feature_start
+        if joint:
+            if step == cfg.feature_start:
+                self.field.set_bounds(self.params["means"])
+            level = self.level_for_step(step)
+            sem = self.render_ld(cams, level)
+            target, valid = self.ld_target(cams, level)
+            l_ld, ld_cos = ld_loss_terms(sem, target, valid)
+            self._check(step, 1, l_ld)
+            loss = loss + cfg.lambda_ld * l_ld
+        loss.backward()
+        for opt in self.optimizers.values():
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+        if joint:
+            self.field_optimizer.step()
+            self.field_optimizer.zero_grad(set_to_none=True)
+        if self.scheduler is not None:
+            self.scheduler.step()
+        if densify:
+            self.strategy.step_post_backward(self.params, self.optimizers, self.strategy_state, step, info,
+                                             packed=False)
+        detach = (lambda t: None if t is None else t.detach())  # noqa: E731
+        return StepStats(loss.detach(), l_pho.detach(), detach(l_ld), psnr(render.detach(), gt),
+                         detach(ld_cos))
+
+    # ----- checkpoint state -------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "gaussians": {k: self.params[k].detach().clone() for k in GAUSSIAN_KEYS},
+            "field": {k: v.clone() for k, v in self.field.state_dict().items()},
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "field_optimizer": self.field_optimizer.state_dict(),
+            "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
+            "strategy_state": strategy_state_to_tensors(self.strategy_state),
+            "first_bad": self.first_bad.clone(),
+        }
+
+    def load_state_dict(self, sd: dict) -> None:
+        """Restore a `state_dict()`: the Gaussian count may differ from the fresh init (densification), so the
+        ParameterDict and its optimizers are rebuilt around the saved tensors before their states load."""
+        frozen = self.cfg.frozen_points
+        self.params = torch.nn.ParameterDict({
+            k: torch.nn.Parameter(sd["gaussians"][k].to(self.device), requires_grad=not (frozen and k == "means"))
+            for k in GAUSSIAN_KEYS})
+        self.field.load_state_dict(sd["field"])
+        self._build_optimizers()
+        for k, o in self.optimizers.items():
+            o.load_state_dict(sd["optimizers"][k])
+        self.field_optimizer.load_state_dict(sd["field_optimizer"])
+        if self.scheduler is not None and sd["scheduler"] is not None:
+            self.scheduler.load_state_dict(sd["scheduler"])
+        self.strategy_state = strategy_state_from_tensors(sd["strategy_state"], self.device)
+        self.first_bad = sd["first_bad"].to(self.device)
+
+    @property
+    def n_gaussians(self) -> int:
+        return int(self.params["means"].shape[0])

@@ -1,0 +1,46 @@
+"""Structured language codebook: cosine k-means for every k in [k_min, k_max], N_c by silhouette -> codebook.zarr."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.cli import StageContext
+from pipeline.codebook import build_codebook
+from pipeline.progress import log
+from pipeline.schemas import CODEBOOK, FEATURES
+from pipeline.store import open_store, write_store
+
+NAME = "codebook"
+NAMESPACES = ("codebook",)
+
+
+@dataclass(frozen=True)
+class CodebookConfig:
+    k_min: int = 8
+    k_max: int = 64
+    n_init: int = 4
+    max_iter: int = 100
+    silhouette_sample: int = 10000
+
+
+def run(ctx: StageContext) -> None:
+    cfg = ctx.get("codebook", CodebookConfig)
+    feats = open_store(ctx.paths.store("features"), FEATURES)
+    res = build_codebook(feats["features"], cfg.k_min, cfg.k_max, n_init=cfg.n_init, max_iter=cfg.max_iter,
+                         silhouette_sample=cfg.silhouette_sample, seed=ctx.base.seed, device=ctx.device)
+    write_store(ctx.paths.store("codebook"), CODEBOOK,
+                {"ks": res.ks.astype(np.int32), "silhouette": res.silhouettes.astype(np.float32),
+                 "centroids": res.centroids, "assignments": res.assignments.astype(np.int32)},
+                stage=NAME, params=ctx.resolved(codebook=cfg),
+                attrs={"scene": ctx.paths.scene, "n_codes": int(res.n_clusters)})
+    plot = ctx.paths.plot("codebook_silhouette.csv")
+    plot.parent.mkdir(parents=True, exist_ok=True)
+    with open(plot, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["k", "silhouette"])
+        for k, s in zip(res.ks, res.silhouettes):
+            w.writerow([int(k), "" if not np.isfinite(s) else f"{float(s):.6f}"])
+    log(f"[codebook] N_c = {res.n_clusters} (best silhouette over k in [{cfg.k_min}, {cfg.k_max}])")

@@ -1,0 +1,31 @@
+"""One unit language feature per mask (OpenCLIP on LangSplat crops, or the oracle) -> features.zarr."""
+
+from __future__ import annotations
+
+from pipeline.cli import StageContext
+from pipeline.embedding import EmbedConfig, embed_views, make_mask_embedder
+from pipeline.progress import log
+from pipeline.resume import ItemCheckpoints
+from pipeline.schemas import FEATURES, MASKS, VIEWS
+from pipeline.store import open_store, write_store
+
+NAME = "embed"
+NAMESPACES = ("embed",)
+
+
+def run(ctx: StageContext) -> None:
+    cfg = ctx.get("embed", EmbedConfig)
+    views = open_store(ctx.paths.store("views"), VIEWS)
+    masks = open_store(ctx.paths.store("masks"), MASKS)
+    params = ctx.resolved(embed=cfg)
+    embedder = make_mask_embedder(cfg, ctx.paths.scene_dir, ctx.base.seed, ctx.device)
+    dim = int(embedder.dim)
+    ckpt = ItemCheckpoints(ctx.paths.checkpoints(NAME), {"params": params, "masks": masks.attrs["params"],
+                                                          "n": masks.sizes["M"]})
+    feats, done = embed_views(views.array("images"), masks, embedder, ckpt, dim)
+    write_store(ctx.paths.store("features"), FEATURES,
+                {"features": feats, "view": masks["view"], "level": masks["level"], "mask": masks["mask"]},
+                stage=NAME, params=params, attrs={"scene": ctx.paths.scene, "levels": masks.attrs["levels"],
+                                                  "backend": cfg.backend})
+    ckpt.clear()
+    log(f"[embed] {feats.shape[0]} features of dim {dim} ({done} views embedded now)")

@@ -1,0 +1,39 @@
+"""Segment every view into multi-level masks (SAM s/m/l/default with LangSplat's NMS, or the oracle) -> masks.zarr."""
+
+from __future__ import annotations
+
+from pipeline.cli import StageContext
+from pipeline.progress import log
+from pipeline.resume import ItemCheckpoints
+from pipeline.schemas import MASKS, VIEWS
+from pipeline.segmentation import SegmentConfig, make_segmenter, segment_views
+from pipeline.store import StoreWriter, open_store
+
+NAME = "segment"
+NAMESPACES = ("segment",)
+
+
+def run(ctx: StageContext) -> None:
+    cfg = ctx.get("segment", SegmentConfig)
+    views = open_store(ctx.paths.store("views"), VIEWS)
+    names = views.names("names")
+    images = views.array("images")
+    V, H, W = len(names), views.sizes["H"], views.sizes["W"]
+    params = ctx.resolved(segment=cfg)
+    segmenter = make_segmenter(cfg, ctx.paths.scene_dir, ctx.device)
+    ckpt = ItemCheckpoints(ctx.paths.checkpoints(NAME), {"params": params, "views": names, "hw": [H, W]})
+    with StoreWriter(ctx.paths.store("masks"), MASKS, stage=NAME, params=params,
+                     attrs={"scene": ctx.paths.scene, "levels": list(cfg.levels), "backend": cfg.backend}) as w:
+        seg = w.create("seg", (V, len(cfg.levels), H, W), "int32")
+
+        def write_seg(v, s):
+            seg[v] = s
+
+        r = segment_views(images, names, cfg, segmenter, ckpt, write_seg)
+        for k in ("offsets", "counts", "boxes", "scores", "view", "level", "mask", "bits", "bit_offset", "crop"):
+            w.write(k, getattr(r, k))
+        if cfg.backend == "oracle":
+            w.write("object", r.object)
+    ckpt.clear()
+    log(f"[segment] {len(r.view)} masks over {V} views x {len(cfg.levels)} levels ({r.work_done} views segmented "
+        f"now, {V - r.work_done} from checkpoints)")

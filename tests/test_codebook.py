@@ -1,0 +1,64 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.metrics import silhouette_score
+
+from pipeline.codebook import build_codebook, spherical_kmeans
+from pipeline.errors import InputError, ParamError
+
+
+def _clusters(rng, n_clusters=7, per=60, dim=64, spread=0.25):
+    centers = rng.normal(size=(n_clusters, dim))
+    centers /= np.linalg.norm(centers, axis=1, keepdims=True)
+    x = np.repeat(centers, per, axis=0) + spread / np.sqrt(dim) * rng.normal(size=(n_clusters * per, dim))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return x.astype(np.float32), np.repeat(np.arange(n_clusters), per)
+
+
+def test_recovers_the_true_cluster_count():
+    x, truth = _clusters(np.random.default_rng(0))
+    cb = build_codebook(x, k_min=3, k_max=12, n_init=2, silhouette_sample=300, seed=0)
+    assert cb.n_clusters == 7
+    np.testing.assert_array_equal(cb.ks, np.arange(3, 13))
+    assert cb.silhouettes.shape == (10,) and np.nanargmax(cb.silhouettes) == 4
+    assert cb.centroids.shape == (7, 64) and cb.centroids.dtype == np.float32
+    assert len(cb.silhouette_rows) == 300
+    # clusters match the truth up to relabelling, and S_j is the plain mean of the members
+    for j in range(7):
+        members = cb.assignments == j
+        assert len(np.unique(truth[members])) == 1
+        np.testing.assert_allclose(cb.centroids[j], x[members].mean(0), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(cb.centroids_unit, axis=1), 1, atol=1e-6)
+
+
+def test_deterministic_and_silhouette_matches_sklearn_cosine():
+    x, _ = _clusters(np.random.default_rng(1), n_clusters=4, per=30, dim=16)
+    a = build_codebook(x, 2, 6, seed=3, silhouette_sample=80)
+    b = build_codebook(x, 2, 6, seed=3, silhouette_sample=80)
+    np.testing.assert_array_equal(a.assignments, b.assignments)
+    np.testing.assert_array_equal(a.silhouettes, b.silhouettes)
+    run = spherical_kmeans(x, int(a.ks[1]), seed=3)
+    rows = a.silhouette_rows
+    direct = silhouette_score(x[rows], run.assignments[rows], metric="cosine")
+    assert a.silhouettes[1] == pytest.approx(direct, abs=1e-5)
+
+
+def test_spherical_kmeans_centroids_are_unit_and_assignments_nearest():
+    x, _ = _clusters(np.random.default_rng(2), n_clusters=3, per=20, dim=8, spread=1.0)
+    run = spherical_kmeans(x * 3.0, 3, seed=0)  # scale does not matter: rows are normalised
+    np.testing.assert_allclose(np.linalg.norm(run.centroids, axis=1), 1, atol=1e-5)
+    np.testing.assert_array_equal(run.assignments, (x @ run.centroids.T).argmax(1))
+
+
+def test_parameter_and_input_errors():
+    x, _ = _clusters(np.random.default_rng(3), n_clusters=2, per=5, dim=4)
+    with pytest.raises(ParamError, match="k_min"):
+        build_codebook(x, 1, 3)
+    with pytest.raises(ParamError, match="k_min"):
+        build_codebook(x, 5, 3)
+    with pytest.raises(ParamError, match="k_max"):
+        build_codebook(x, 2, 11)
+    x[2, 1] = np.nan
+    with pytest.raises(InputError, match="1 of 10 rows"):
+        build_codebook(x, 2, 3)

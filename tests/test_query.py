@@ -1,0 +1,252 @@
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pipeline.errors import ParamError
+from pipeline.models.attention import CodebookAttention, MLPDecoder, random_codebook
+from pipeline.query import (Selection3DConfig, classify_gaussians, commutation_check, gaussian_relevancy,
+                            language_features, relevancy_from_scores, relevancy_maps, render_selection_mask,
+                            select_gaussians, text_scores)
+from pipeline.relevance import relevancy, relevancy_reference
+
+
+def _module(seed: int, d: int = 8, D: int = 32, n_codes: int = 10) -> CodebookAttention:
+    return CodebookAttention(d, D, n_codes, d_h=16, codebook_init=random_codebook(n_codes, D, seed + 50) * 0.8,
+                             seed=seed)
+
+
+def _peaked(codes: torch.Tensor, scale: float) -> CodebookAttention:
+    """Attention whose logits are scale * m / sqrt(K) over K codes (d = d_h = K): m = e_k picks code k."""
+    K, D = codes.shape
+    mod = CodebookAttention(K, D, K, d_h=K, codebook_init=codes.numpy())
+    with torch.no_grad():
+        mod.q.weight.copy_(scale * torch.eye(K))
+        mod.q.bias.zero_()
+        mod.k.weight.copy_(torch.linalg.pinv(codes).T)                          # K(S) = S pinv(S) = I
+        mod.k.bias.zero_()
+    return mod
+
+
+def _texts(n: int, D: int = 32, seed: int = 0) -> torch.Tensor:
+    return F.normalize(torch.randn(n, D, generator=torch.Generator().manual_seed(seed)), dim=-1)
+
+
+def test_fast_and_direct_paths_agree():
+    mod = _module(0)
+    ld = torch.randn(6, 7, 8, generator=torch.Generator().manual_seed(1))
+    f_fast, f_ref = language_features(ld, mod), language_features(ld, mod, fast=False)
+    assert f_fast.shape == (6, 7, 32)
+    torch.testing.assert_close(f_fast, f_ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(f_ref.norm(dim=-1), torch.ones(6, 7))
+    t = _texts(5)
+    torch.testing.assert_close(text_scores(ld, mod, t), text_scores(ld, mod, t, fast=False), atol=1e-5, rtol=1e-5)
+    pos, neg = t[:3], t[3:]
+    s = f_ref @ t.T
+    torch.testing.assert_close(relevancy_from_scores(s[..., :3], s[..., 3:]), relevancy(f_ref, pos, neg))
+
+
+def test_relevancy_maps_equal_a_direct_loop():
+    mods = [_module(1), MLPDecoder(8, 32, hidden=16, seed=2), _module(3)]   # the mlp level takes the direct path
+    ld = torch.randn(3, 3, 4, 8, generator=torch.Generator().manual_seed(4))
+    pos, neg = _texts(2, seed=5), _texts(4, seed=6)
+    out = relevancy_maps(ld, mods, pos, neg)
+    assert out.shape == (3, 2, 3, 4) and out.dtype == torch.float32
+    ref = torch.empty(3, 2, 3, 4, dtype=torch.float64)
+    with torch.no_grad():
+        for lv in range(3):
+            for y in range(3):
+                for x in range(4):
+                    f = F.normalize(mods[lv](ld[lv, y, x][None])[0], dim=-1)         # [1, D]
+                    ref[lv, :, y, x] = relevancy_reference(f, pos, neg)[0]
+    torch.testing.assert_close(out.double(), ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(relevancy_maps(ld, mods, pos, neg, fast=False), out, atol=1e-5, rtol=0)
+    # 3D is the same computation over Gaussians
+    g = gaussian_relevancy(ld.reshape(3, 12, 8), mods, pos, neg)
+    torch.testing.assert_close(g, out.permute(0, 2, 3, 1).reshape(3, 12, 2))
+
+
+def _rel() -> torch.Tensor:
+    """[L=2, N=6, Q=3]: q0 best on level 0 (Gaussians 0, 1), q1 matches nothing (all < 0.5; its max 0.45 is on
+    level 0), q2 best on level 1 (Gaussians 3, 4)."""
+    r = torch.full((2, 6, 3), 0.2)
+    r[0, :, 0] = torch.tensor([0.90, 0.85, 0.20, 0.10, 0.30, 0.40])
+    r[1, :, 0] = torch.tensor([0.60, 0.55, 0.50, 0.40, 0.30, 0.20])
+    r[0, :, 1] = torch.tensor([0.30, 0.45, 0.10, 0.10, 0.20, 0.15])
+    r[1, :, 1] = torch.tensor([0.20, 0.25, 0.10, 0.40, 0.10, 0.10])
+    r[0, :, 2] = torch.tensor([0.10, 0.10, 0.30, 0.70, 0.60, 0.10])
+    r[1, :, 2] = torch.tensor([0.10, 0.10, 0.10, 0.95, 0.90, 0.10])
+    return r
+
+
+def test_selection_rule_on_handcrafted_relevancy():
+    sel = select_gaussians(_rel(), Selection3DConfig())
+    assert sel.level.tolist() == [0, 0, 1]
+    assert sel.selected[0].nonzero().squeeze(1).tolist() == [0, 1]
+    assert not sel.selected[1].any()                         # matches nothing -> selects nothing
+    assert sel.selected[2].nonzero().squeeze(1).tolist() == [3, 4]
+    torch.testing.assert_close(sel.max_relevancy, torch.tensor([0.90, 0.45, 0.95]))
+    # without the absolute guard the pure min-max rule picks the best of the unmatched query
+    loose = select_gaussians(_rel(), Selection3DConfig(min_relevancy=None))
+    assert loose.selected[1].nonzero().squeeze(1).tolist() == [1]
+    # a higher tau keeps only the top one
+    assert select_gaussians(_rel(), Selection3DConfig(tau=0.9)).selected[0].nonzero().squeeze(1).tolist() == [0]
+    # opacity filter removes candidates (Gaussian 1)
+    opac = torch.tensor([0.9, 0.05, 0.9, 0.9, 0.9, 0.9])
+    op = select_gaussians(_rel(), Selection3DConfig(min_opacity=0.1), opacities=opac)
+    assert op.selected[0].nonzero().squeeze(1).tolist() == [0]
+    # fixed level
+    fixed = select_gaussians(_rel(), Selection3DConfig(level=1))
+    assert fixed.level.tolist() == [1, 1, 1] and fixed.selected[0].nonzero().squeeze(1).tolist() == [0, 1]
+    with pytest.raises(ParamError, match="tau"):
+        Selection3DConfig(tau=1.5).validate()
+
+
+def _cam(W: int = 40, H: int = 30, f: float = 40.0) -> tuple[torch.Tensor, torch.Tensor]:
+    K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], dtype=torch.float32)
+    return torch.eye(4), K
+
+
+def test_render_selection_mask_renders_only_selected():
+    W, H = 40, 30
+    vm, K = _cam(W, H)
+    means = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 4.0]])                # A in front, B behind and larger
+    quats = torch.tensor([[1.0, 0, 0, 0]] * 2)
+    scales = torch.tensor([[0.3] * 3, [1.2] * 3])
+    opac = torch.tensor([0.99, 0.99])
+    a_only = render_selection_mask(means, quats, scales, opac, torch.tensor([True, False]), vm, K, W, H)
+    b_only = render_selection_mask(means, quats, scales, opac, torch.tensor([False, True]), vm, K, W, H)
+    none = render_selection_mask(means, quats, scales, opac, torch.tensor([False, False]), vm, K, W, H)
+    assert a_only.dtype == torch.bool and a_only.shape == (H, W) and not none.any()
+    # A's footprint: alpha = 0.99 exp(-r^2 / (2 sigma^2)) > 0.7, sigma^2 = (f s / z)^2 + eps2d
+    r = math.sqrt(((40 * 0.3 / 2.0) ** 2 + 0.3) * 2 * math.log(0.99 / 0.7))
+    n = int(a_only.sum())
+    assert abs(n - math.pi * r * r) < 0.15 * math.pi * r * r
+    assert a_only[H // 2, W // 2] and not a_only[0, 0]
+    assert b_only.sum() > 3 * n and b_only[H // 2, W // 2]                 # A is not rendered, so no occlusion
+    assert not b_only[0, 0]
+
+
+def test_point_argmax_classes():
+    codes = _texts(4)
+    mod = _peaked(codes, scale=20.0)
+    m = F.one_hot(torch.tensor([2, 0, 3, 3, 1]), 4).float()
+    assert classify_gaussians(m, mod, codes).tolist() == [2, 0, 3, 3, 1]
+    assert classify_gaussians(m, mod, codes[[3, 2, 1, 0]]).tolist() == [1, 3, 0, 0, 2]
+    rnd = _module(7)
+    mm = torch.randn(50, 8, generator=torch.Generator().manual_seed(8))
+    t = _texts(6, seed=9)
+    got = classify_gaussians(mm, rnd, t)
+    assert got.dtype == torch.int64
+    assert torch.equal(got, classify_gaussians(mm, rnd, t, fast=False))
+
+
+def _blobs(n: int, seed: int, spread: float, scale: float):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.cat([(torch.rand(n, 2, generator=g) - 0.5) * spread, 3 + torch.rand(n, 1, generator=g)], 1)
+    quats = F.normalize(torch.randn(n, 4, generator=g), dim=-1)
+    scales = scale * (0.5 + torch.rand(n, 3, generator=g))
+    opac = 0.5 + 0.5 * torch.rand(n, generator=g)
+    return means, quats, scales, opac
+
+
+def test_commutation_check():
+    W, H = 40, 30
+    vm, K = _cam(W, H)
+    # linear case: attention independent of m (Q = 0) -> L_hat constant -> both maps proportional -> cos 1
+    means, quats, scales, opac = _blobs(30, 0, 2.0, 0.15)
+    lin = _module(1, d=8)
+    with torch.no_grad():
+        lin.q.weight.zero_()
+    m = torch.randn(30, 8, generator=torch.Generator().manual_seed(2))
+    c_lin = commutation_check(means, quats, scales, opac, m, lin, vm, K, W, H, channel_chunk=8)
+    assert c_lin == pytest.approx(1.0, abs=1e-5)
+    # one-hot case: two separated objects, each Gaussian's m = 10 e_k of its object, peaked attention
+    codes = _texts(2)
+    peaked = _peaked(codes, scale=10.0)
+    ma, qa, sa, oa = _blobs(20, 3, 0.6, 0.1)
+    mb, qb, sb, ob = _blobs(20, 4, 0.6, 0.1)
+    ma[:, 0] -= 0.8
+    mb[:, 0] += 0.8
+    means2, quats2 = torch.cat([ma, mb]), torch.cat([qa, qb])
+    scales2, opac2 = torch.cat([sa, sb]), torch.cat([oa, ob])
+    m2 = 10.0 * F.one_hot(torch.tensor([0] * 20 + [1] * 20), 2).float()
+    c_hot = commutation_check(means2, quats2, scales2, opac2, m2, peaked, vm, K, W, H)
+    assert c_hot > 0.999
+    # general case: overlapping Gaussians with different m. Near-uniform attention (fresh init) is almost linear;
+    # sharp attention (Q x 20) is not, and the check shows it
+    c_soft = commutation_check(means, quats, scales, opac, 3 * m, _module(5, d=8), vm, K, W, H, channel_chunk=8)
+    sharp = _module(5, d=8)
+    with torch.no_grad():
+        sharp.q.weight.mul_(20.0)
+    c_sharp = commutation_check(means, quats, scales, opac, 3 * m, sharp, vm, K, W, H, channel_chunk=8)
+    print(f"commutation mean cos: linear {c_lin:.6f}, one-hot {c_hot:.6f}, random soft attention {c_soft:.4f}, "
+          f"random sharp attention {c_sharp:.4f}")
+    assert c_soft > 0.99 and 0.5 < c_sharp < 0.99
+
+
+# ------------------------------------------------------------------------------------------ GPU speed
+def _bench(fn, reps: int = 20) -> float:
+    for _ in range(3):
+        fn()
+    torch.cuda.synchronize()
+    ts = []
+    for _ in range(reps):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        fn()
+        b.record()
+        torch.cuda.synchronize()
+        ts.append(a.elapsed_time(b))
+    return float(np.median(ts))
+
+
+def _gpu_scene(n: int, W: int, H: int):
+    g = torch.Generator(device="cuda").manual_seed(0)
+    f = 0.9 * W
+    K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], device="cuda")
+    z = 2 + 3 * torch.rand(n, 1, device="cuda", generator=g)
+    xy = (torch.rand(n, 2, device="cuda", generator=g) - 0.5) * z * torch.tensor([W / f, H / f], device="cuda")
+    means = torch.cat([xy, z], 1)
+    quats = F.normalize(torch.randn(n, 4, device="cuda", generator=g), dim=-1)
+    scales = 0.005 + 0.01 * torch.rand(n, 3, device="cuda", generator=g)
+    opac = torch.rand(n, device="cuda", generator=g)
+    return means, quats, scales, opac, torch.eye(4, device="cuda"), K
+
+
+@pytest.mark.gpu
+def test_query_speed_on_cuda():
+    from pipeline.render import rasterize
+
+    W, H, N, d, D, Nc = 988, 731, 1_000_000, 16, 512, 64
+    means, quats, scales, opac, vm, K = _gpu_scene(N, W, H)
+    m = torch.randn(N, d, device="cuda") * 0.3
+    mod = CodebookAttention(d, D, Nc, codebook_init=random_codebook(Nc, D, 0)).cuda().eval()
+    pos, neg = F.normalize(torch.randn(5, D, device="cuda"), dim=-1), F.normalize(torch.randn(4, D, device="cuda"),
+                                                                                   dim=-1)
+
+    def render():
+        return rasterize(means, quats, scales, opac, m, vm[None], K[None], W, H)[0][0]   # [H, W, d]
+
+    t_render = _bench(render)
+    ld = render()
+    t_full = _bench(lambda: language_features(render(), mod))                         # 512-D map, fp16
+    t_rel = _bench(lambda: relevancy_maps(render()[None], [mod], pos, neg))
+    t_rel_direct = _bench(lambda: relevancy_maps(ld[None], [mod], pos, neg, fast=False), reps=5)
+    m3 = m[None].expand(3, N, d)
+    cfg = Selection3DConfig()
+    t_3d = _bench(lambda: select_gaussians(gaussian_relevancy(m3, [mod] * 3, pos, neg), cfg))
+    fast = relevancy_maps(ld[None], [mod], pos, neg)
+    ref = relevancy_maps(ld[None], [mod], pos, neg, fast=False)
+    err = float((fast - ref).abs().max())
+    print(f"\n{torch.cuda.get_device_name()}: LD render {t_render:.2f} ms; render + 512-D map (fp16) {t_full:.2f} ms "
+          f"({1000 / t_full:.0f} fps); render + fast relevancy {t_rel:.2f} ms ({1000 / t_rel:.0f} fps); direct "
+          f"relevancy (no render) {t_rel_direct:.2f} ms; 3D query 1M x 3 levels + selection {t_3d:.2f} ms; "
+          f"|fast - direct| max {err:.2e}")
+    assert err < 2e-2
+    assert 1000 / t_full >= 200 and t_3d <= 20

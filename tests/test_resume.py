@@ -1,0 +1,17 @@
+import numpy as np
+
+from pipeline.resume import ItemCheckpoints
+
+
+def test_resume_and_key_change(tmp_path):
+    c = ItemCheckpoints(tmp_path / "ck", {"a": 1})
+    assert c.resumed == 0
+    c.save(0, x=np.arange(3))
+    c.save(2, x=np.arange(4))
+    c2 = ItemCheckpoints(tmp_path / "ck", {"a": 1})
+    assert c2.resumed == 2 and c2.finished() == [0, 2] and c2.done(2) and not c2.done(1)
+    np.testing.assert_array_equal(c2.load(2)["x"], np.arange(4))
+    c3 = ItemCheckpoints(tmp_path / "ck", {"a": 2})  # other settings: start over
+    assert c3.resumed == 0 and c3.finished() == []
+    c3.clear()
+    assert not (tmp_path / "ck").exists()

@@ -1,0 +1,180 @@
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import InputError, ParamError, TrainingError
+from pipeline.models.attention import random_codebook
+from pipeline.train.stage2 import PixelPoolBuilder, Stage2Config, Stage2Data, Stage2Level, train_stage2
+
+
+def _synthetic(seed: int = 0, n_codes: int = 8, D: int = 64, d: int = 16, V: int = 4, H: int = 24, W: int = 32,
+               rows_per_code: int = 6, noise: float = 0.05):
+    """Mask features = known unit code + noise (norm ~noise), renormalised; LD query = linear map of the code
+    index + noise (std 0.05). Codebook init = per-code mean of the features (what k-means converges to)."""
+    rng = np.random.default_rng(seed)
+    codes = rng.standard_normal((n_codes, D))
+    codes /= np.linalg.norm(codes, axis=1, keepdims=True)
+    code_of_row = np.repeat(np.arange(n_codes), rows_per_code)
+    feats = codes[code_of_row] + noise * rng.standard_normal((len(code_of_row), D)) / np.sqrt(D)
+    feats /= np.linalg.norm(feats, axis=1, keepdims=True)
+    proj = 0.5 * rng.standard_normal((n_codes, d))
+    fi = rng.integers(-1, len(code_of_row), size=(V, H, W)).astype(np.int32)       # -1: no mask
+    ld = proj[code_of_row[np.maximum(fi, 0)]] + 0.05 * rng.standard_normal((V, H, W, d))
+    ld[fi < 0] = 0.0
+    cb = np.stack([feats[code_of_row == k].mean(0) for k in range(n_codes)])
+    data = Stage2Data.from_dense(["s"], [ld.astype(np.float32)], [fi], feats.astype(np.float32),
+                                 cb.astype(np.float32), pool_per_view=10**6, seed=seed)
+    return data, codes, code_of_row
+
+
+CFG = Stage2Config(iterations=200, n_pixels=512, lr=1e-2, lr_codebook=1e-2, log_every=50, ckpt_every=50)
+
+
+def test_recovers_target_features():
+    data, codes, _ = _synthetic()
+    res = train_stage2(data, CFG)
+    lv = res.levels[0]
+    print(f"synthetic stage2: final mean cos(L, L_hat) = {lv.final_cos:.4f}, entropy = {lv.final_entropy:.4f}")
+    assert lv.final_cos >= 0.95
+    assert res.work_done == CFG.iterations == lv.work_done
+    assert lv.curves.step.tolist() == [50, 100, 150, 200]
+    assert lv.curves.cos[-1] > lv.curves.cos[0] - 1e-6 and lv.curves.loss[-1] < lv.curves.loss[0]
+    assert lv.usage.shape == (8,) and lv.usage.sum() == min(CFG.usage_pixels, data.levels[0].ld.shape[0])
+    assert (lv.usage > 0).sum() == 8          # every code answers its own pixels
+    assert lv.state.kind == "attention" and lv.state.arrays["codebook"].shape == (8, 64)
+
+
+def test_deterministic_on_cpu():
+    data, _, _ = _synthetic(seed=1)
+    cfg = replace(CFG, iterations=60)
+    a, b = train_stage2(data, cfg), train_stage2(data, cfg)
+    for k, v in a.levels[0].state.arrays.items():
+        assert np.array_equal(v, b.levels[0].state.arrays[k]), k
+    assert np.array_equal(a.levels[0].curves.loss, b.levels[0].curves.loss)
+
+
+def test_entropy_term_lowers_attention_entropy():
+    data, _, _ = _synthetic(seed=2)
+    cfg = replace(CFG, iterations=300, lr=1e-3, lr_codebook=1e-3)
+    low = train_stage2(data, replace(cfg, lambda_entropy=0.0)).levels[0]
+    high = train_stage2(data, replace(cfg, lambda_entropy=0.1)).levels[0]
+    print(f"entropy: lambda 0 -> {low.final_entropy:.3f}, lambda 0.1 -> {high.final_entropy:.3f}")
+    assert high.final_entropy < 0.7 * low.final_entropy
+
+
+def test_random_init_differs_from_kmeans_init():
+    data, _, _ = _synthetic(seed=3)
+    cfg = replace(CFG, iterations=1, lr_codebook=1e-9)   # one step, codebook practically frozen
+    km = train_stage2(data, cfg).levels[0].state.arrays["codebook"]
+    rnd = train_stage2(data, replace(cfg, codebook_init="random")).levels[0].state.arrays["codebook"]
+    np.testing.assert_allclose(km, data.codebook, atol=1e-6)
+    np.testing.assert_allclose(rnd, random_codebook(8, 64, seed=cfg.seed), atol=1e-6)   # level 0 seed
+    assert rnd.shape == km.shape and not np.allclose(rnd, km, atol=0.1)
+    # and it trains to a different codebook
+    full = replace(CFG, iterations=100)
+    a = train_stage2(data, full).levels[0].state.arrays["codebook"]
+    b = train_stage2(data, replace(full, codebook_init="random")).levels[0].state.arrays["codebook"]
+    assert not np.allclose(a, b, atol=0.1)
+
+
+def test_mlp_decoder_ablation_trains():
+    data, _, _ = _synthetic(seed=4)
+    lv = train_stage2(data, replace(CFG, decoder="mlp", iterations=100)).levels[0]
+    assert lv.state.kind == "mlp" and "codebook" not in lv.state.arrays
+    assert lv.final_entropy == 0.0 and np.all(lv.curves.l_entropy == 0.0)
+    assert lv.final_cos > 0.9 and lv.usage.sum() > 0
+
+
+def test_resume_is_exact(tmp_path):
+    data, _, _ = _synthetic(seed=5)
+    cfg = replace(CFG, iterations=100)
+    straight = train_stage2(data, cfg).levels[0]
+    first = train_stage2(data, replace(cfg, iterations=50), ckpt_dir=tmp_path).levels[0]
+    assert first.work_done == 50 and (tmp_path / "stage2_s.pt").exists()
+    resumed = train_stage2(data, cfg, ckpt_dir=tmp_path).levels[0]
+    assert resumed.work_done == 50
+    for k, v in straight.state.arrays.items():
+        assert np.array_equal(v, resumed.state.arrays[k]), k
+    assert np.array_equal(straight.curves.loss, resumed.curves.loss)
+    again = train_stage2(data, cfg, ckpt_dir=tmp_path).levels[0]
+    assert again.work_done == 0 and np.array_equal(again.state.arrays["codebook"], straight.state.arrays["codebook"])
+    # other settings: the checkpoint is not used
+    other = train_stage2(data, replace(cfg, lambda_entropy=0.01), ckpt_dir=tmp_path).levels[0]
+    assert other.work_done == 100
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_non_finite_loss_names_iteration_and_term():
+    data, _, _ = _synthetic(seed=6)
+    with pytest.raises(TrainingError, match=r"iteration \d+ \(term: \w+\)"):
+        train_stage2(data, replace(CFG, lr=1e30, lr_codebook=1e30, iterations=50))
+
+
+def test_config_and_data_validation():
+    with pytest.raises(ParamError, match="lambda_entropy"):
+        Stage2Config(lambda_entropy=-1.0).validate()
+    with pytest.raises(ParamError, match="ckpt_every"):
+        Stage2Config(log_every=30, ckpt_every=100).validate()
+    with pytest.raises(ParamError, match="codebook_init"):
+        Stage2Config(codebook_init="kmedoids").validate()  # type: ignore[arg-type]
+    data, _, _ = _synthetic(seed=7)
+    lv = data.levels[0]
+    bad = Stage2Data((Stage2Level("s", lv.ld, lv.row + 10**6),), data.features, data.codebook)
+    with pytest.raises(InputError, match="row out of range"):
+        train_stage2(bad, CFG)
+    bad_cb = Stage2Data(data.levels, data.features, data.codebook[:, :10])
+    with pytest.raises(InputError, match="codebook"):
+        train_stage2(bad_cb, CFG)
+
+
+def test_pixel_pool_only_masked_pixels_and_torch_equals_numpy():
+    rng = np.random.default_rng(0)
+    fi = rng.integers(-1, 5, size=(2, 10, 12)).astype(np.int32)
+    ld = rng.standard_normal((2, 10, 12, 4)).astype(np.float32)
+    a, b = PixelPoolBuilder("m", 30, seed=1), PixelPoolBuilder("m", 30, seed=1)
+    for v in range(2):
+        a.add_view(ld[v], fi[v])
+        b.add_view(torch.from_numpy(ld[v]), torch.from_numpy(fi[v]))
+    pa, pb = a.finish(), b.finish()
+    assert pa.ld.dtype == np.float16 and pa.row.dtype == np.int32 and pa.ld.shape == (60, 4)
+    assert np.array_equal(pa.ld, pb.ld) and np.array_equal(pa.row, pb.row)
+    assert (pa.row >= 0).all()
+    # each pooled pixel is a real (ld, row) pair of its view
+    flat_ld, flat_fi = ld[0].reshape(-1, 4).astype(np.float16), fi[0].reshape(-1)
+    for x, r in zip(pa.ld[:30], pa.row[:30]):
+        hits = np.flatnonzero((flat_ld == x).all(1))
+        assert len(hits) and flat_fi[hits[0]] == r
+    small = PixelPoolBuilder("m", 10**6, seed=0)
+    small.add_view(ld[0], fi[0])
+    assert small.finish().ld.shape[0] == int((fi[0] >= 0).sum())
+    empty = PixelPoolBuilder("m", 10, seed=0)
+    empty.add_view(ld[0], np.full((10, 12), -1, np.int32))
+    with pytest.raises(InputError, match="no masked pixel"):
+        empty.finish()
+
+
+@pytest.mark.gpu
+def test_speed_and_memory_on_cuda():
+    """10k iterations of 32,768 pixels, a 13 M-pixel pool (200 views x 65,536), 60k rows, Nc = 64: <= 60 s, <= 8 GB."""
+    dev = torch.device("cuda")
+    rng = np.random.default_rng(0)
+    R, D, d, Nc, P = 60_000, 512, 16, 64, 200 * 65_536
+    feats = rng.standard_normal((R, D)).astype(np.float32)
+    feats /= np.linalg.norm(feats, axis=1, keepdims=True)
+    cb = feats[rng.choice(R, Nc, replace=False)].copy()
+    lv = Stage2Level("s", rng.standard_normal((P, d)).astype(np.float16), rng.integers(0, R, P).astype(np.int32))
+    data = Stage2Data((lv,), feats, cb)
+    torch.cuda.reset_peak_memory_stats()
+    t = time.perf_counter()
+    res = train_stage2(data, Stage2Config(iterations=10_000, log_every=500, ckpt_every=1000), device=dev)
+    torch.cuda.synchronize()
+    el = time.perf_counter() - t
+    peak = torch.cuda.max_memory_allocated() / 2**30
+    print(f"stage2 10k iterations on {torch.cuda.get_device_name()}: {el:.1f} s, peak {peak:.2f} GiB")
+    assert res.levels[0].work_done == 10_000
+    assert el <= 60.0 and peak <= 8.0
