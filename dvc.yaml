@@ -117,3 +117,134 @@ stages:
             x: k
             y: silhouette
             cache: false
+
+  stage1:
+    foreach: ${scenes}
+    do:
+      cmd: opengaff stage1 ${key} --profile ${item}
+      deps:
+        - data/artifacts/${key}/views.zarr
+        - data/artifacts/${key}/masks.zarr
+        - data/artifacts/${key}/pca.zarr
+        - stages/stage1.py
+        - pipeline/train
+        - pipeline/models
+        - pipeline/render
+        - pipeline/losses.py
+        - pipeline/supervision.py
+        - pipeline/store.py
+        - pipeline/schemas.py
+      params:
+        - base
+        - stage1
+        - profiles.${item}.base
+        - profiles.${item}.stage1
+      outs:
+        - data/artifacts/${key}/stage1.zarr
+        - data/artifacts/${key}/stage1.ply
+      metrics:
+        - data/metrics/${key}.stage1.json:
+            cache: false
+      plots:
+        - data/artifacts/${key}/plots/stage1_curves.csv:
+            x: step
+            y: psnr
+            cache: false
+
+  stage2:
+    foreach: ${scenes}
+    do:
+      cmd: opengaff stage2 ${key} --profile ${item}
+      deps:
+        - data/artifacts/${key}/views.zarr
+        - data/artifacts/${key}/masks.zarr
+        - data/artifacts/${key}/features.zarr
+        - data/artifacts/${key}/codebook.zarr
+        - data/artifacts/${key}/stage1.zarr
+        - stages/stage2.py
+        - pipeline/train
+        - pipeline/models
+        - pipeline/render
+        - pipeline/trained.py
+        - pipeline/supervision.py
+        - pipeline/store.py
+        - pipeline/schemas.py
+      params:
+        - base
+        - stage2
+        - profiles.${item}.base
+        - profiles.${item}.stage2
+      outs:
+        - data/artifacts/${key}/stage2.zarr
+      plots:
+        - data/artifacts/${key}/plots/stage2_curves.csv:
+            x: step
+            y: cos
+            cache: false
+        - data/artifacts/${key}/plots/stage2_codebook_usage.csv:
+            x: entry
+            y: count
+            template: bar_horizontal
+            cache: false
+
+  query:
+    foreach: ${scenes}
+    do:
+      cmd: opengaff query ${key} --profile ${item}
+      deps:
+        - data/scenes/${key}
+        - data/artifacts/${key}/views.zarr
+        - data/artifacts/${key}/stage1.zarr
+        - data/artifacts/${key}/stage2.zarr
+        - stages/query.py
+        - pipeline/evaluation.py
+        - pipeline/query.py
+        - pipeline/relevance.py
+        - pipeline/labels.py
+        - pipeline/embedding.py
+        - pipeline/encoders
+        - pipeline/trained.py
+        - pipeline/train
+        - pipeline/models
+        - pipeline/render
+        - pipeline/metrics/classes.py
+        - pipeline/store.py
+        - pipeline/schemas.py
+      params:
+        - base
+        - query
+        - embed
+        - profiles.${item}.base
+        - profiles.${item}.query
+        - profiles.${item}.embed
+      outs:
+        - data/artifacts/${key}/query.zarr
+
+  metrics:
+    foreach: ${scenes}
+    do:
+      cmd: opengaff metrics ${key} --profile ${item}
+      deps:
+        - data/artifacts/${key}/query.zarr
+        - stages/metrics.py
+        - pipeline/scoring.py
+        - pipeline/metrics
+        - pipeline/labels.py
+        - pipeline/viz.py
+        - pipeline/store.py
+        - pipeline/schemas.py
+      params:
+        - base
+        - metrics
+        - profiles.${item}.base
+        - profiles.${item}.metrics
+      outs:
+        - data/artifacts/${key}/pictures
+      metrics:
+        - data/metrics/${key}.json:
+            cache: false
+      plots:
+        - data/artifacts/${key}/plots/queries.csv:
+            x: pair
+            y: iou_3d
+            cache: false

@@ -59,6 +59,58 @@ codebook:
   max_iter: 100
   silhouette_sample: 10000
 
+stage1:  # paper: 30k iterations, appearance only for the first 15k, then jointly the feature field (lambda_LD 0.01)
+  iterations: 30000
+  feature_start: 15000
+  densify_until: 15000
+  refine_start: 500
+  refine_every: 100
+  reset_every: 3000
+  sh_degree: 3
+  sh_degree_interval: 1000
+  lambda_ld: 0.01
+  ssim_lambda: 0.2
+  pe_freqs: 10
+  field_width: 128
+  field_layers: 3
+  levels: [s, m, l]
+  ld_dim: 16
+  batch_size: 1
+  frozen_points: false
+  log_every: 100
+  eval_every: 0
+  ckpt_every: 1000
+
+stage2:  # paper: 10k iterations, 32,768 sampled pixels, d_h 128, lambda_entropy 0.001
+  iterations: 10000
+  n_pixels: 32768
+  d_h: 128
+  lr: 1.0e-3
+  lr_codebook: 1.0e-3
+  lambda_entropy: 0.001
+  codebook_init: kmeans
+  decoder: attention
+  pool_per_view: 65536
+  log_every: 100
+  ckpt_every: 1000
+
+query:
+  selection:
+    tau: 0.6
+    min_relevancy: 0.5
+    min_opacity: null
+    level: null
+  alpha_thresh: 0.7
+  temperature: 10.0
+  negatives: [object, things, stuff, texture]
+  point_level: l
+  point_min_opacity: 0.1
+
+metrics:
+  protocol: langsplat
+  mask_thresh: 0.4
+  pictures: true
+
 profiles:
   paper:
     base: {}
@@ -67,6 +119,10 @@ profiles:
     embed: {}
     pca: {}
     codebook: {}
+    stage1: {}
+    stage2: {}
+    query: {}
+    metrics: {}
   demo:
     base: {}
     import:
@@ -81,3 +137,22 @@ profiles:
     codebook:
       k_min: 4
       k_max: 16
+    stage1:
+      iterations: 600
+      feature_start: 300
+      densify_until: 300
+      refine_start: 100
+      refine_every: 50
+      reset_every: 100000
+      sh_degree: 1
+      sh_degree_interval: 100
+      log_every: 20
+      ckpt_every: 100
+    stage2:
+      iterations: 300
+      n_pixels: 4096
+      pool_per_view: 8192
+      log_every: 20
+      ckpt_every: 100
+    query: {}
+    metrics: {}

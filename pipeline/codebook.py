@@ -4,7 +4,7 @@ k-means "with cosine similarity" is spherical k-means, implemented here in torch
 row goes to the centroid of highest cosine, a centroid is the normalised mean of its rows; k-means++ seeding
 (squared chordal distance 2 - 2cos, i.e. Euclidean k-means++ on the unit sphere) from a numpy Generator seeded by
 (seed, k, init); n_init restarts, the one with the highest total cosine wins; an empty cluster is re-seeded with
-the row farthest from its centroid. Deterministic: no atomics (index_add_ on CPU, a one-hot matmul on CUDA).
+the row farthest from its centroid. Deterministic: cluster sums are a one-hot matmul (no atomics).
 N_c = argmax of sklearn's silhouette score with the cosine metric on one seeded subsample of at most
 `silhouette_sample` rows (the same rows for every k; the cosine distances of that sample are computed once with
 sklearn's cosine_distances and passed as metric="precomputed", which is what metric="cosine" computes).
@@ -73,9 +73,8 @@ def _kmeanspp(x: torch.Tensor, k: int, rng: np.random.Generator) -> torch.Tensor
 
 
 def _cluster_sums(x: torch.Tensor, a: torch.Tensor, k: int) -> torch.Tensor:
-    """[k, D] sums of the rows of each cluster, deterministic on every device."""
-    if x.device.type == "cpu":
-        return torch.zeros((k, x.shape[1]), dtype=x.dtype).index_add_(0, a, x)
+    """[k, D] sums of the rows of each cluster as a one-hot matmul: deterministic (no atomics) and, on a busy
+    CPU, much faster than index_add_ (whose OpenMP barrier stalls when cores are shared)."""
     onehot = torch.nn.functional.one_hot(a, k).to(x.dtype)  # [R, k]
     return onehot.T @ x
 

@@ -25,6 +25,10 @@ from pipeline.relevance import relevancy
 CHUNK = 1 << 20  # rows per step: bounds the [rows, Nc] / [rows, D] temporaries
 
 
+def _cat(parts: list[Tensor]) -> Tensor:
+    return parts[0] if len(parts) == 1 else torch.cat(parts)  # one chunk: no copy of a full-size map
+
+
 # ------------------------------------------------------------------------------------------ features
 @torch.no_grad()
 def language_features(ld: Tensor, module: Decoder, fast: bool = True, chunk: int = CHUNK) -> Tensor:
@@ -38,7 +42,7 @@ def language_features(ld: Tensor, module: Decoder, fast: bool = True, chunk: int
         parts = [fa.features(flat[a:a + chunk]) for a in range(0, flat.shape[0], chunk)]
     else:
         parts = [F.normalize(module(flat[a:a + chunk].float())[0], dim=-1) for a in range(0, flat.shape[0], chunk)]
-    return torch.cat(parts).reshape(*ld.shape[:-1], -1)                             # [..., D]
+    return _cat(parts).reshape(*ld.shape[:-1], -1)                                  # [..., D]
 
 
 @torch.no_grad()
@@ -53,7 +57,7 @@ def text_scores(ld: Tensor, module: Decoder, text: Tensor, fast: bool = True, ch
         t = text.to(flat.device, torch.float32)
         parts = [language_features(flat[a:a + chunk], module, fast=False) @ t.T
                  for a in range(0, flat.shape[0], chunk)]
-    return torch.cat(parts).reshape(*ld.shape[:-1], text.shape[0])                  # [..., T]
+    return _cat(parts).reshape(*ld.shape[:-1], text.shape[0])                       # [..., T]
 
 
 def relevancy_from_scores(s_pos: Tensor, s_neg: Tensor, temperature: float = 10.0) -> Tensor:

@@ -57,3 +57,36 @@ CODEBOOK = Schema("codebook", 1, (
     Field("centroids", "float32", ("C", "D")),
     Field("assignments", "int32", ("M",)),
 ), attrs=("scene", "n_codes"))
+
+STAGE1 = Schema("stage1", 1, (
+    Field("means", "float32", ("N", 3)),
+    Field("quats", "float32", ("N", 4)),
+    Field("scales", "float32", ("N", 3)),  # log scales
+    Field("opacities", "float32", ("N",)),  # logits
+    Field("sh0", "float32", ("N", 1, 3)),
+    Field("shN", "float32", ("N", "S", 3)),
+    Field("sem_opacities", "float32", ("N",)),  # logits of the separate semantic opacity
+), attrs=("scene", "levels", "scene_scale"), prefixes=("field.",))  # field.<name>: the feature field's weights
+
+STAGE2 = Schema("stage2", 1, (
+    Field("usage", "int64", ("L", "C")),  # argmax-attention counts per codebook entry, per level
+), attrs=("scene", "levels", "decoders"), prefixes=("decoder.",))  # decoder.<level>.<name>: trained weights + codebook
+
+# One row per (eval frame, label category) pair; maps at the label resolution.
+QUERY = Schema("query", 1, (
+    Field("frames", STR, ("E",)),
+    Field("frame_view", "int32", ("E",)),
+    Field("rgb", "uint8", ("E", "H", "W", 3)),
+    Field("pair_frame", "int32", ("Q",)),
+    Field("pair_category", STR, ("Q",)),
+    Field("relevancy", "float16", ("Q", "L", "H", "W")),
+    Field("gt", "bool", ("Q", "H", "W")),
+    Field("pred3d", "bool", ("Q", "H", "W")),
+    Field("n_selected", "int32", ("Q",)),
+    Field("level3d", "int32", ("Q",)),
+    Field("max_rel3d", "float32", ("Q",)),
+    Field("boxes", "float32", ("B", 4)),  # x1 y1 x2 y2 of every GT box, box_pair = its pair
+    Field("box_pair", "int32", ("B",)),
+    Field("point_gt", "int32", ("P",), optional=True),  # raw label id per ground-truth point
+    Field("point_pred", "int32", ("T", "P"), optional=True),  # predicted raw id per class list (attrs class_lists)
+), attrs=("scene", "levels"))

@@ -46,6 +46,7 @@ class Schema:
     version: int
     fields: tuple[Field, ...]
     attrs: tuple[str, ...] = ()  # attribute keys that must be present
+    prefixes: tuple[str, ...] = ()  # extra arrays named "<prefix><anything>" (e.g. a model's state dict)
 
     def field(self, name: str) -> Field:
         for f in self.fields:
@@ -84,7 +85,8 @@ def _check(schema: Schema, where: str, arrays: Mapping[str, tuple[tuple[int, ...
             elif sizes.setdefault(want, got) != got:
                 raise StoreError(f"{where}: field '{f.name}' axis {ax} ({want}) is {got}, but {want} = "
                                  f"{sizes[want]} elsewhere in the store")
-    extra = sorted(set(arrays) - {f.name for f in schema.fields})
+    extra = sorted(n for n in set(arrays) - {f.name for f in schema.fields}
+                   if not any(n.startswith(p) for p in schema.prefixes))
     if extra:
         raise StoreError(f"{where}: field '{extra[0]}' is not in schema {schema.name} v{schema.version}")
     return sizes
@@ -123,8 +125,13 @@ class StoreWriter:
         self.root.attrs.update(meta)
         self._done = False
 
+    def _field(self, name: str, dtype: str | None = None) -> Field:
+        if any(name.startswith(p) for p in self.schema.prefixes):
+            return Field(name, dtype or "float32", ())
+        return self.schema.field(name)
+
     def create(self, name: str, shape: tuple[int, ...], dtype: str) -> zarr.Array:
-        f = self.schema.field(name)
+        f = self._field(name, dtype)
         if dtype != f.dtype:
             raise TypeError(f"{name}: dtype {dtype} != schema {f.dtype}")  # a bug, not user input
         zdtype = str if dtype == STR else dtype
@@ -134,7 +141,7 @@ class StoreWriter:
                                       fill_value="" if dtype == STR else 0)
 
     def write(self, name: str, data: Any) -> None:
-        f = self.schema.field(name)
+        f = self._field(name, _dtype_tag(np.asarray(data)) if not isinstance(data, list) else STR)
         if f.dtype == STR:
             arr = np.asarray(list(data), dtype=object).astype(str) if len(data) else np.zeros((0,), dtype="<U1")
         else:
@@ -221,10 +228,14 @@ class Store:
             raise StoreError(f"{self.path}: field '{name}' is missing")
         return self.group[name]
 
+    def prefixed(self, prefix: str) -> dict[str, np.ndarray]:
+        """All arrays named `<prefix>...`, keyed by the rest of the name."""
+        return {n[len(prefix):]: np.asarray(a[...]) for n, a in sorted(self.group.arrays()) if n.startswith(prefix)}
+
     def __getitem__(self, name: str) -> np.ndarray:
         a = self.array(name)
         out = a[...]
-        if self.schema.field(name).dtype == STR:
+        if not any(name.startswith(p) for p in self.schema.prefixes) and self.schema.field(name).dtype == STR:
             return np.array([str(v) for v in np.asarray(out).ravel()], dtype=object).reshape(np.shape(out))
         return np.asarray(out)
 

@@ -174,9 +174,20 @@ class FoldedAttention:
         return torch.softmax(logits, dim=-1).reshape(*m.shape[:-1], self.n_codes)
 
     def features(self, m: Tensor, normalize: bool = True) -> Tensor:
-        """L_hat [..., D] (unit rows if normalize). Materialises the D-dim map: use `scores` for relevancy."""
-        f = self.weights(m) @ self.values                                           # [..., D]
-        return F.normalize(f, dim=-1) if normalize else f
+        """L_hat [..., D] (unit rows if normalize). Materialises the D-dim map: use `scores` for relevancy.
+
+        Normalising scales A's rows by 1/|L_hat| (from the Gram matrix) before the one [.., Nc] x [Nc, D] product,
+        so the D-dim map is written once and never re-read.
+        """
+        a = self.weights(m)                                                         # [..., Nc]
+        if normalize:
+            a = a * self._inv_norm(a)
+        return a @ self.values                                                      # [..., D]
+
+    def _inv_norm(self, a: Tensor) -> Tensor:
+        """1 / |A V| per row [..., 1], via |A V|^2 = A G A^T."""
+        n2 = ((a @ self.gram) * a).sum(dim=-1, keepdim=True)                        # [..., 1]
+        return torch.rsqrt(n2.float().clamp_min(1e-24)).to(a.dtype)
 
     def text_table(self, text: Tensor) -> Tensor:
         """V t^T [Nc, T] for unit text embeddings text [T, D] (computed once per query set)."""
@@ -186,7 +197,4 @@ class FoldedAttention:
         """Dot products of the (unit, if normalize) language feature with each text: [..., T], from A alone."""
         a = self.weights(m)                                                         # [..., Nc]
         s = a @ table                                                               # [..., T]
-        if normalize:
-            n2 = ((a @ self.gram) * a).sum(dim=-1, keepdim=True)                    # [..., 1] = |L_hat|^2
-            s = s * torch.rsqrt(n2.float().clamp_min(1e-24)).to(s.dtype)
-        return s
+        return s * self._inv_norm(a) if normalize else s

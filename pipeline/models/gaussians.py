@@ -136,7 +136,8 @@ def init_gaussians(xyz: np.ndarray, rgb: np.ndarray, *, sh_degree: int, init_opa
 def _to_params(tensors: dict[str, torch.Tensor], frozen_means: bool,
                device: torch.device | str) -> torch.nn.ParameterDict:
     return torch.nn.ParameterDict({
-        k: torch.nn.Parameter(tensors[k].to(device=device, dtype=torch.float32).contiguous(),
+        # clone: the Parameter must never alias the caller's numpy arrays (Adam updates it in place)
+        k: torch.nn.Parameter(tensors[k].to(device=device, dtype=torch.float32).clone(),
                               requires_grad=not (frozen_means and k == "means"))
         for k in GAUSSIAN_KEYS})
 

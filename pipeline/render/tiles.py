@@ -17,9 +17,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-DEFAULT_TILE_SIZE = 16
-# Elements (tiles x pixels x Gaussians) of one compositing batch: ~8 MB per float32 temporary.
-DEFAULT_ELEMENT_BUDGET = 1 << 21
+# The torch backend's own tiling. It need not be gsplat's 16: the radius box is conservative (outside it
+# alpha < 1/255), so any tiling gives the same image. Measured on CPU: 4x4 tiles waste the fewest
+# (pixel, Gaussian) pairs on small Gaussians, and batches of 2^17 elements keep temporaries in cache.
+DEFAULT_TILE_SIZE = 4
+# Elements (tiles x pixels x Gaussians) of one compositing batch: 0.5 MB per float32 temporary.
+DEFAULT_ELEMENT_BUDGET = 1 << 17
 
 
 @dataclass(frozen=True)

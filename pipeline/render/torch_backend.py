@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
@@ -70,33 +71,47 @@ class _Batch:
     vis: Tensor  # [B, P, K] exp(-sigma)
     a_raw: Tensor  # [B, P, K] opacity * exp(-sigma), unclamped
     alpha: Tensor  # [B, P, K] alpha actually composited (0 where skipped or after the early stop)
+    one_minus: Tensor  # [B, P, K] 1 - alpha before the early-stop mask (equal to it where composited)
     t_excl: Tensor  # [B, P, K] transmittance in front of each Gaussian
     t_final: Tensor  # [B, P] transmittance after the last composited Gaussian
     w: Tensor  # [B, P, K] blending weight alpha * T
 
 
+def _below(value: float, dtype: torch.dtype) -> float:
+    """The largest `dtype` number below `value`, so that `threshold(x, _below(v), ...)` keeps exactly x >= v."""
+    v = torch.tensor(value, dtype=dtype)
+    return torch.nextafter(v, torch.tensor(-torch.inf, dtype=dtype)).item()
+
+
 def _alphas(m2: Tensor, con: Tensor, op: Tensor, px: Tensor, py: Tensor) -> _Batch:
-    """m2 [B, K, 2], con [B, K, 3], op [B, K], px/py [B, ts] -> alphas and transmittances of the batch."""
+    """m2 [B, K, 2], con [B, K, 3], op [B, K], px/py [B, ts] -> alphas and transmittances of the batch.
+
+    Masks are applied with float ops (threshold, ceil) rather than boolean tensors: on CPU, where() and
+    masked_fill() over bool masks run ~10x slower than an arithmetic op of the same size.
+    """
     B, K = op.shape
     ts = px.shape[1]
+    dt = op.dtype
     dx = m2[:, None, :, 0] - px[:, :, None]  # [B, ts(col), K]
     dy = m2[:, None, :, 1] - py[:, :, None]  # [B, ts(row), K]
     ca, cb, cc = con[:, None, :, 0], con[:, None, :, 1], con[:, None, :, 2]  # [B, 1, K]
-    # -sigma = -(0.5 a dx^2 + 0.5 c dy^2 + b dx dy), built [B, row, col, K] from the per-axis parts
-    neg_quad = -(0.5 * ca * dx * dx)[:, None, :, :] - (0.5 * cc * dy * dy)[:, :, None, :]  # [B, ts, ts, K]
-    neg_sigma = torch.addcmul(neg_quad, (-cb * dx)[:, None, :, :], dy[:, :, None, :]).reshape(B, ts * ts, K)
-    vis = torch.exp(neg_sigma)  # [B, P, K]
+    # sigma = 0.5 a dx^2 + 0.5 c dy^2 + b dx dy, built [B, row, col, K] from the per-axis parts
+    quad = (0.5 * ca * dx * dx)[:, None, :, :] + (0.5 * cc * dy * dy)[:, :, None, :]  # [B, ts, ts, K]
+    sigma = quad.addcmul_((cb * dx)[:, None, :, :], dy[:, :, None, :]).reshape(B, ts * ts, K)  # [B, P, K]
+    F.threshold(sigma, _below(0.0, dt), torch.inf, inplace=True)  # gsplat skips sigma < 0: alpha -> 0
+    vis = sigma.neg_().exp_()  # [B, P, K] exp(-sigma), in place over sigma
     a_raw = vis * op[:, None, :]
-    alpha = torch.clamp_max(a_raw, MAX_ALPHA)
-    alpha = alpha * ((alpha >= ALPHA_THRESHOLD) & (neg_sigma <= 0))  # gsplat skips sigma < 0 and alpha < 1/255
-    t_incl = torch.cumprod(1.0 - alpha, dim=-1)  # [B, P, K] transmittance after each Gaussian
-    keep = t_incl > T_EPS  # a prefix: the early stop excludes the Gaussian that would cross 1e-4
-    n_keep = keep.sum(dim=-1, keepdim=True)  # [B, P, 1]
-    alpha = alpha * keep
+    alpha = F.threshold(a_raw.clamp_max(MAX_ALPHA), _below(ALPHA_THRESHOLD, dt), 0.0, inplace=True)  # < 1/255
+    one_minus = 1.0 - alpha  # [B, P, K]
+    t_incl = torch.cumprod(one_minus, dim=-1)  # [B, P, K] transmittance after each Gaussian
+    # early stop: a pixel ends before the Gaussian that would take T to <= 1e-4 (t_incl is non-increasing)
+    alpha.mul_(F.threshold(t_incl, T_EPS, 0.0).ceil_())  # x (1 if T > 1e-4 else 0)
+    t_final = F.threshold(t_incl, T_EPS, 1.0).amin(dim=-1)  # [B, P] T after the last composited one
     t_excl = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], dim=-1)  # [B, P, K]
-    last = torch.gather(t_incl, -1, (n_keep - 1).clamp_min(0))[..., 0]  # [B, P]
-    t_final = torch.where(n_keep[..., 0] > 0, last, torch.ones_like(last))
-    return _Batch(dx=dx, dy=dy, vis=vis, a_raw=a_raw, alpha=alpha, t_excl=t_excl, t_final=t_final, w=alpha * t_excl)
+    return _Batch(
+        dx=dx, dy=dy, vis=vis, a_raw=a_raw, alpha=alpha, one_minus=one_minus,
+        t_excl=t_excl, t_final=t_final, w=alpha * t_excl,
+    )  # fmt: skip
 
 
 def _flat_with_pad(x: Tensor) -> Tensor:
@@ -162,16 +177,19 @@ class _Composite(torch.autograd.Function):
             # alphas: d out / d alpha_k = T_k c_k - (sum_{j>k} w_j c_j + T_final bg) / (1 - alpha_k)
             gc = torch.bmm(v_out, gcol.transpose(1, 2))  # [B, P, K]  v_out . c_k
             wgc = r.w * gc
-            behind = torch.flip(torch.cumsum(torch.flip(wgc, [-1]), -1), [-1]) - wgc  # [B, P, K]
+            behind = torch.flip(torch.flip(wgc, [-1]).cumsum_(-1), [-1]).sub_(wgc)  # [B, P, K] sum_{j>k}
             g_bg = (v_out * bg[cam][:, None, :]).sum(-1)  # [B, P]
             tail = (r.t_final * (g_bg - v_a_out))[..., None]  # [B, P, 1] background and alpha-output terms
-            v_alpha = torch.addcmul(r.t_excl * gc, behind + tail, 1.0 / (1.0 - r.alpha), value=-1.0)
-            live = (r.alpha > 0) & (r.a_raw <= MAX_ALPHA)  # composited, and not on the 0.999 clamp
-            u = (r.vis * v_alpha) * live  # [B, P, K] = d L / d opacity per pixel; d L / d sigma = -opacity * u
-            g_op.index_add_(0, flat, u.sum(1).reshape(-1))
+            v_alpha = r.t_excl.mul_(gc).sub_(behind.add_(tail).div_(r.one_minus))  # [B, P, K] (reuses buffers)
+            # only composited Gaussians off the 0.999 clamp get sigma/opacity gradients (as gsplat)
+            live = r.alpha.ceil_()  # 1 where composited (alpha in [1/255, 0.999]), else 0
+            if bool((gop > MAX_ALPHA).any()):  # only such opacities can reach the clamp
+                live = live * (r.a_raw <= MAX_ALPHA)
+            u = r.vis.mul_(v_alpha).mul_(live)  # [B, P, K] d L / d opacity; d L / d sigma = -opacity * u
             u4 = u.reshape(B, ts, ts, K)  # [B, row, col, K]
             s_col = u4.sum(1)  # [B, col, K]
             s_row = u4.sum(2)  # [B, row, K]
+            g_op.index_add_(0, flat, s_col.sum(1).reshape(-1))
             dx, dy = r.dx, r.dy  # [B, col, K], [B, row, K]
             u_dx = (s_col * dx).sum(1)  # [B, K]  sum_p u dx
             u_dy = (s_row * dy).sum(1)

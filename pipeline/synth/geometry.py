@@ -184,8 +184,8 @@ def local_normal(prim: Primitive, q: np.ndarray) -> np.ndarray:
 
 def intersect_ref(prim: Primitive, o: np.ndarray, d: np.ndarray) -> float:
     """Scalar reference of `intersect` for one ray (tests compare it against the vectorised path)."""
-    q = [(float(x)) for x in (o - prim.c) @ prim.R]
-    v = [(float(x)) for x in d @ prim.R]
+    q = [float(x) for x in (o - prim.c) @ prim.R]
+    v = [float(x) for x in d @ prim.R]
     s = [float(x) for x in prim.s]
     cands: list[float] = []
     if prim.kind == "ellipsoid":

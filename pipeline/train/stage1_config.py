@@ -76,7 +76,7 @@ class Stage1Config:
     seed: int = 0
     log_every: int = 100
     eval_every: int = 0  # 0: evaluate once, at the end
-    ckpt_every: int = 1000
+    ckpt_every: int = 2500  # a 1M-Gaussian checkpoint (params + Adam moments) is ~0.7 GB
 
     def validate(self) -> "Stage1Config":
         """Raise ParamError naming the first bad field (as `stage1.<field>`)."""

@@ -213,7 +213,7 @@ def config_hash(cfg: Stage2Config, level: Stage2Level, features: np.ndarray, cod
     h = hashlib.sha256(json.dumps({"v": CKPT_VERSION, "cfg": keep, "level": level.name}, sort_keys=True).encode())
     for a in (level.ld, level.row, features, codebook):
         h.update(str((a.dtype.str, a.shape)).encode())
-        h.update(np.ascontiguousarray(a).tobytes())
+        h.update(memoryview(np.ascontiguousarray(a).reshape(-1).view(np.uint8)))
     return h.hexdigest()[:16]
 
 
@@ -258,7 +258,10 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
     step, curve_rows = 0, []
     ckpt = ckpt_dir / f"stage2_{level.name}.pt" if ckpt_dir is not None else None
     if ckpt is not None and ckpt.exists():
-        st = torch.load(ckpt, map_location="cpu", weights_only=True)
+        try:
+            st = torch.load(ckpt, map_location="cpu", weights_only=True)
+        except Exception as e:  # truncated or foreign file: name it, no traceback
+            raise InputError(f"{ckpt}: unreadable stage-2 checkpoint ({type(e).__name__}: {str(e)[:120]})") from None
         if st.get("config_hash") != hashes:
             log(f"[stage2:{level.name}] checkpoint {ckpt} is from other settings/data: starting fresh")
         elif int(st["step"]) > cfg.iterations:

@@ -129,3 +129,17 @@ def test_numpy_round_trip_and_errors():
     bad = dict(arrays, scales=arrays["scales"][:5])
     with pytest.raises(InputError, match="scales"):
         gaussians_from_numpy(bad)
+
+
+def test_parameters_never_alias_the_input_arrays():
+    xyz = np.random.default_rng(2).normal(size=(10, 3)).astype(np.float32)
+    keep = xyz.copy()
+    g = init_gaussians(xyz, np.full((10, 3), 0.5, np.float32), sh_degree=0)
+    with torch.no_grad():
+        g["means"].add_(1.0)  # what Adam does
+    np.testing.assert_array_equal(xyz, keep)
+    arrays = gaussians_to_numpy(g)
+    g2 = gaussians_from_numpy(arrays)
+    with torch.no_grad():
+        g2["means"].add_(1.0)
+    np.testing.assert_array_equal(arrays["means"], keep + 1.0)

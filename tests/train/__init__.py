@@ -8,8 +8,20 @@ each view gets its own code row (the group's code plus a little per-view noise, 
 from __future__ import annotations
 
 import numpy as np
+import pytest
+import torch
 
 from pipeline.train.stage1_config import Stage1Data
+
+
+@pytest.fixture()
+def one_thread():
+    """Tiny renders are dominated by thread hand-offs: on the shared 2-core box one intra-op thread is ~4x
+    faster than two. (Import this fixture into a test module and mark the module `usefixtures`.)"""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 SPHERES = np.array([[0.0, 0.0, 0.0, 0.45], [0.75, 0.35, 0.1, 0.3], [-0.6, 0.55, -0.05, 0.33],
                     [0.1, -0.75, 0.15, 0.35]])  # x, y, z, radius

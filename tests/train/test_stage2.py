@@ -107,6 +107,9 @@ def test_resume_is_exact(tmp_path):
     other = train_stage2(data, replace(cfg, lambda_entropy=0.01), ckpt_dir=tmp_path).levels[0]
     assert other.work_done == 100
     assert not list(tmp_path.glob("*.tmp"))
+    (tmp_path / "stage2_s.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="stage2_s.pt"):
+        train_stage2(data, cfg, ckpt_dir=tmp_path)
 
 
 def test_non_finite_loss_names_iteration_and_term():

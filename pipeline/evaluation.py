@@ -1,0 +1,146 @@
+"""Answer the benchmark's text queries on a trained scene: 2D relevancy maps, 3D selections, per-point classes.
+
+The query stage is thin; this is where the eval frames, the label categories and the trained models meet.
+Eval frames are rendered at the label's own resolution (intrinsics scaled from the imported view), so GT polygons
+are never resampled.
+
+Point benchmark: with frozen points (ScanNet protocol) Gaussian i is point i. Otherwise (a densified LERF-style
+scene) each ground-truth point takes the class of its nearest Gaussian among those with opacity >= 0.1
+(documented choice; the protocol's opacity filter applied to the candidates instead of the points).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.errors import InputError, ParamError
+from pipeline.labels import FrameLabels, load_label_dir
+from pipeline.metrics.classes import ClassList
+from pipeline.progress import Progress, log
+from pipeline.query import (Selection3DConfig, classify_gaussians, gaussian_relevancy, relevancy_maps,
+                            render_selection_mask, select_gaussians)
+from pipeline.relevance import NEGATIVES
+from pipeline.scene import scale_K
+from pipeline.train.stage1 import gaussian_ld_features, render_ld, render_rgb
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """`query` namespace."""
+
+    selection: Selection3DConfig = field(default_factory=Selection3DConfig)
+    alpha_thresh: float = 0.7  # OpenGaussian: rendered alpha of the selected Gaussians > 0.7
+    temperature: float = 10.0
+    negatives: tuple[str, ...] = NEGATIVES
+    point_level: str = "l"  # level whose features classify points
+    point_min_opacity: float = 0.1
+
+    def validate(self) -> None:
+        if not 0.0 < self.alpha_thresh < 1.0:
+            raise ParamError("alpha_thresh: must be in (0, 1)")
+        if not self.negatives:
+            raise ParamError("negatives: at least one canonical negative is needed")
+
+
+@dataclass
+class EvalFrame:
+    labels: FrameLabels
+    view: int  # index into views.zarr
+
+
+def match_frames(label_dir: Path, names: list[str]) -> list[EvalFrame]:
+    """Label files whose frame is among the views; the others are reported by name and skipped."""
+    if not label_dir.is_dir():
+        return []
+    frames, _ = load_label_dir(label_dir)
+    stems = {Path(n).stem: i for i, n in enumerate(names)}
+    out = []
+    for fr in frames:
+        if fr.stem not in stems:
+            log(f"warning: {fr.source or fr.frame_name}: frame {fr.stem!r} is not among the imported views; skipped")
+            continue
+        if not fr.categories:
+            log(f"warning: {fr.source or fr.frame_name}: no usable object; skipped")
+            continue
+        out.append(EvalFrame(fr, stems[fr.stem]))
+    sizes = {(f.labels.width, f.labels.height) for f in out}
+    if len(sizes) > 1:
+        raise InputError(f"{label_dir}: label frames have different sizes {sorted(sizes)}; LERF-OVS frames share one")
+    return out
+
+
+@dataclass
+class FrameAnswer:
+    rgb: np.ndarray  # uint8 [H, W, 3] rendered view
+    categories: list[str]
+    relevancy: np.ndarray  # float16 [Q, L, H, W]
+    gt: np.ndarray  # bool [Q, H, W]
+    pred3d: np.ndarray  # bool [Q, H, W]
+    n_selected: np.ndarray  # int32 [Q]
+    level3d: np.ndarray  # int32 [Q]
+    max_rel3d: np.ndarray  # float32 [Q]
+
+
+@torch.no_grad()
+def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray, w2c: np.ndarray,
+                  view_hw: tuple[int, int], cfg: QueryConfig, device) -> list[FrameAnswer]:
+    """2D relevancy (per level) and the 3D selection rendered to a mask, for every (frame, category)."""
+    g = model.gaussians
+    neg = torch.as_tensor(text.encode_text(list(cfg.negatives)), device=device)  # [J, D]
+    m = gaussian_ld_features(g, model.field).permute(1, 0, 2).contiguous()  # [L, N, d]
+    scales, opac = torch.exp(g["scales"]), torch.sigmoid(g["opacities"])
+    L = len(decoders)
+    out = []
+    with Progress(len(frames), "query frames", unit="frames") as prog:
+        for fr in frames:
+            H, W = fr.labels.height, fr.labels.width
+            Kv = torch.as_tensor(scale_K(K[fr.view], W / view_hw[1], H / view_hw[0]), device=device)[None]
+            vm = torch.as_tensor(w2c[fr.view], device=device)[None]
+            cats = [c.category for c in fr.labels.categories]
+            pos = torch.as_tensor(text.encode_text(cats), device=device)  # [Q, D]
+            rgb, _ = render_rgb(g, Kv, vm, W, H)
+            ld = torch.stack([render_ld(g, model.field, Kv, vm, W, H, li)[0] for li in range(L)])  # [L, H, W, d]
+            rel2d = relevancy_maps(ld, decoders, pos, neg, cfg.temperature)  # [L, Q, H, W]
+            rel3d = gaussian_relevancy(m, decoders, pos, neg, cfg.temperature)  # [L, N, Q]
+            sel = select_gaussians(rel3d, cfg.selection, opac)
+            pred = torch.stack([render_selection_mask(g["means"], g["quats"], scales, opac, sel.selected[q], vm[0],
+                                                      Kv[0], W, H, cfg.alpha_thresh) for q in range(len(cats))])
+            out.append(FrameAnswer(
+                rgb=(rgb[0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy(), categories=cats,
+                relevancy=rel2d.permute(1, 0, 2, 3).cpu().numpy().astype(np.float16),
+                gt=np.stack([c.mask for c in fr.labels.categories]).astype(bool), pred3d=pred.cpu().numpy(),
+                n_selected=sel.selected.sum(1).cpu().numpy().astype(np.int32),
+                level3d=sel.level.cpu().numpy().astype(np.int32),
+                max_rel3d=sel.max_relevancy.cpu().numpy().astype(np.float32)))
+            prog.update(1)
+    return out
+
+
+@torch.no_grad()
+def classify_points(model, decoders, levels: list[str], text, classes: ClassList, points_xyz: np.ndarray,
+                    cfg: QueryConfig, frozen: bool, device) -> np.ndarray:
+    """Predicted raw class id (from `classes.ids`) of every ground-truth point; 0 = ignored (low opacity)."""
+    if cfg.point_level not in levels:
+        raise ParamError(f"point_level: {cfg.point_level!r} is not a trained level ({levels})")
+    li = levels.index(cfg.point_level)
+    g = model.gaussians
+    m = gaussian_ld_features(g, model.field)[:, li]  # [N, d]
+    cls_text = torch.as_tensor(text.encode_text(list(classes.names)), device=device)  # [K, D]
+    k = classify_gaussians(m, decoders[li], cls_text).cpu().numpy()  # [N] in [0, K)
+    ids = np.asarray(classes.ids, np.int32)[k]  # [N]
+    keep = torch.sigmoid(g["opacities"]).cpu().numpy() >= cfg.point_min_opacity  # [N]
+    if frozen:
+        if len(ids) != len(points_xyz):
+            raise InputError(f"frozen points: {len(ids)} Gaussians but {len(points_xyz)} ground-truth points")
+        return np.where(keep, ids, 0).astype(np.int32)
+    if not keep.any():
+        return np.zeros(len(points_xyz), np.int32)
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(g["means"].detach().cpu().numpy()[keep])
+    _, nn = tree.query(points_xyz, k=1)
+    return ids[keep][nn].astype(np.int32)

@@ -1,0 +1,126 @@
+"""Score a query.zarr: LERF-OVS 2D mIoU / localization, 3D mIoU / Acc@0.25, point mIoU / mAcc, and pictures."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.errors import ParamError
+from pipeline.labels import CategoryGT, sanitize_category
+from pipeline.metrics import lerf2d, lerf3d
+from pipeline.metrics.classes import ClassList
+from pipeline.metrics.points import point_metrics
+from pipeline.progress import log
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """`metrics` namespace."""
+
+    protocol: Literal["langsplat", "langsplatv2"] = "langsplat"
+    mask_thresh: float = 0.4
+    pictures: bool = True
+
+    def validate(self) -> None:
+        if not 0.0 <= self.mask_thresh < 1.0:
+            raise ParamError("mask_thresh: must be in [0, 1)")
+
+
+@dataclass
+class PairScore:
+    frame: str
+    category: str
+    r2d: lerf2d.Query2DResult
+    r3d: lerf3d.Query3DResult
+    n_selected: int
+
+
+def _clean(x):
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return None if not math.isfinite(float(x)) else round(float(x), 6)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def score_pairs(q, cfg: MetricsConfig) -> list[PairScore]:
+    frames = q.names("frames")
+    cats = q.names("pair_category")
+    pf, bp, boxes = q["pair_frame"], q["box_pair"], q["boxes"]
+    rel, gt, pred3d, nsel = q.array("relevancy"), q.array("gt"), q.array("pred3d"), q["n_selected"]
+    out = []
+    for i, c in enumerate(cats):
+        g = CategoryGT(c, np.asarray(gt[i]), boxes[bp == i].astype(np.float64))
+        r2 = lerf2d.evaluate_query_2d(np.asarray(rel[i], np.float32), g, protocol=cfg.protocol,
+                                      mask_thresh=cfg.mask_thresh)
+        p3 = np.asarray(pred3d[i])
+        r3 = lerf3d.evaluate_query_3d(p3 if p3.any() else None, g.mask, frames[pf[i]], c)
+        out.append(PairScore(frames[pf[i]], c, r2, r3, int(nsel[i])))
+    return out
+
+
+def score_points(q) -> dict:
+    out = {}
+    if "point_pred" not in q:
+        return out
+    gt = q["point_gt"]
+    for t, cl in enumerate(q.attrs["class_lists"]):
+        classes = ClassList(cl["name"], tuple(cl["ids"]), tuple(cl["names"]))
+        pm = point_metrics(classes.remap(q["point_pred"][t]), classes.remap(gt), classes.n_classes)
+        out[cl["name"]] = pm.as_dict(list(classes.names))
+    return out
+
+
+def summary(pairs: list[PairScore], points: dict) -> dict:
+    res: dict = {}
+    if pairs:
+        res["lerf2d"] = lerf2d.summarize([p.r2d for p in pairs]).as_dict()
+        res["lerf3d"] = lerf3d.summarize([p.r3d for p in pairs]).as_dict()
+    if points:
+        res["points"] = points
+    return _clean(res)
+
+
+def write_pair_csv(path: Path, pairs: list[PairScore]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["pair", "frame", "category", "iou_2d", "loc_hit", "level_2d", "iou_3d", "n_selected"])
+        for i, p in enumerate(pairs):
+            w.writerow([i, p.frame, p.category, f"{p.r2d.iou:.6f}", int(p.r2d.hit), p.r2d.level,
+                        f"{p.r3d.iou:.6f}", p.n_selected])
+
+
+def write_pictures(folder: Path, q, pairs: list[PairScore]) -> int:
+    """One PNG per eval frame: a row per category (RGB | GT | relevancy | 2D prediction | 3D prediction)."""
+    from pipeline.viz import eval_panel, save_png
+
+    folder.mkdir(parents=True, exist_ok=True)
+    frames, rgb, rel = q.names("frames"), q.array("rgb"), q.array("relevancy")
+    pf, gt, pred3d = q["pair_frame"], q.array("gt"), q.array("pred3d")
+    n = 0
+    for fi, stem in enumerate(frames):
+        rows = []
+        for i in np.flatnonzero(pf == fi).tolist():
+            p = pairs[i]
+            heat = np.asarray(rel[i, p.r2d.level], np.float32)
+            rows.append(eval_panel(np.asarray(rgb[fi]), np.asarray(gt[i]), heat, p.r2d.pred_mask,
+                                   np.asarray(pred3d[i]),
+                                   f"{p.category}: 2D IoU {p.r2d.iou:.2f} {'hit' if p.r2d.hit else 'miss'}, "
+                                   f"3D IoU {p.r3d.iou:.2f} ({p.n_selected} Gaussians)"))
+        if rows:
+            wmax = max(r.shape[1] for r in rows)
+            rows = [np.pad(r, ((0, 0), (0, wmax - r.shape[1]), (0, 0))) for r in rows]
+            save_png(folder / f"{sanitize_category(stem)}.png", np.concatenate(rows, 0))
+            n += 1
+    log(f"[metrics] wrote {n} eval pictures to {folder}")
+    return n

@@ -1,0 +1,50 @@
+"""Load trained artifacts back into modules: the one place stage1.zarr / stage2.zarr become torch objects."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pipeline.models.attention import DecoderState
+from pipeline.schemas import STAGE1, STAGE2
+from pipeline.store import open_store
+from pipeline.train.stage1 import load_stage1_model
+
+
+@dataclass
+class Stage1Model:
+    gaussians: torch.nn.ParameterDict
+    field: torch.nn.Module
+    levels: tuple[str, ...]
+    scene_scale: float
+
+
+def load_stage1(path, device) -> Stage1Model:
+    s = open_store(path, STAGE1)
+    arrays = {f.name: s[f.name] for f in STAGE1.fields}
+    g, f = load_stage1_model(arrays, s.prefixed("field."), device=device, source=str(path))
+    return Stage1Model(g, f, tuple(s.attrs["levels"]), float(s.attrs["scene_scale"]))
+
+
+def decoder_states_to_arrays(states: dict[str, DecoderState]) -> tuple[dict[str, np.ndarray], dict]:
+    arrays, meta = {}, {}
+    for lv, st in states.items():
+        for k, a in st.arrays.items():
+            arrays[f"decoder.{lv}.{k}"] = np.asarray(a, np.float32)
+        meta[lv] = {"kind": st.kind, "d": st.d, "D": st.D, "n_codes": st.n_codes, "d_h": st.d_h, "hidden": st.hidden}
+    return arrays, meta
+
+
+def load_decoders(path, device) -> tuple[list[str], list[torch.nn.Module], object]:
+    """-> (levels, one eval-mode decoder per level, the store)."""
+    s = open_store(path, STAGE2)
+    levels = list(s.attrs["levels"])
+    mods = []
+    for lv in levels:
+        m = s.attrs["decoders"][lv]
+        arrays = s.prefixed(f"decoder.{lv}.")
+        st = DecoderState(m["kind"], m["d"], m["D"], m["n_codes"], m["d_h"], m["hidden"], arrays)
+        mods.append(st.to_module(device))
+    return levels, mods, s

@@ -1,0 +1,41 @@
+"""Score the queries: LERF-OVS 2D mIoU + localization, 3D mIoU + Acc@0.25, point mIoU/mAcc -> data/metrics/<scene>.json."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from pipeline.cli import StageContext
+from pipeline.progress import log
+from pipeline.schemas import QUERY
+from pipeline.scoring import MetricsConfig, score_pairs, score_points, summary, write_pair_csv, write_pictures
+from pipeline.store import open_store
+
+NAME = "metrics"
+NAMESPACES = ("metrics",)
+
+
+def run(ctx: StageContext) -> None:
+    cfg = ctx.get("metrics", MetricsConfig)
+    q = open_store(ctx.paths.store("query"), QUERY)
+    pairs = score_pairs(q, cfg)
+    res = summary(pairs, score_points(q))
+    out = ctx.paths.metrics()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(res, indent=2, sort_keys=True) + "\n")
+    tmp.replace(out)
+    write_pair_csv(ctx.paths.plot("queries.csv"), pairs)
+    pics = ctx.paths.pictures
+    shutil.rmtree(pics, ignore_errors=True)
+    if cfg.pictures:
+        write_pictures(pics, q, pairs)
+    else:
+        pics.mkdir(parents=True, exist_ok=True)
+    parts = []
+    if "lerf2d" in res:
+        parts.append(f"2D mIoU {res['lerf2d']['miou']:.3f} loc {res['lerf2d']['loc_acc']:.3f}")
+        parts.append(f"3D mIoU {res['lerf3d']['miou']:.3f} Acc@0.25 {res['lerf3d']['acc_25']:.3f}")
+    for name, pm in res.get("points", {}).items():
+        parts.append(f"points[{name}] mIoU {pm['miou']} mAcc {pm['macc']}")
+    log(f"[metrics] {ctx.paths.scene}: " + "; ".join(parts))

@@ -1,0 +1,80 @@
+"""Stage 2: codebook attention per level (stage 1 frozen), trained on sampled masked pixels -> stage2.zarr."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from pipeline.cli import StageContext
+from pipeline.progress import Progress, log
+from pipeline.schemas import CODEBOOK, FEATURES, MASKS, STAGE2, VIEWS
+from pipeline.store import StoreWriter, open_store
+from pipeline.supervision import check_same_scene, row_index
+from pipeline.train.stage1 import render_ld
+from pipeline.train.stage2 import PixelPoolBuilder, Stage2Config, Stage2Data, train_stage2
+from pipeline.trained import decoder_states_to_arrays, load_stage1
+
+NAME = "stage2"
+NAMESPACES = ("stage2",)
+
+
+@torch.no_grad()
+def build_pools(model, views, rows: np.ndarray, cfg: Stage2Config, device) -> list:
+    """Render each training view's LD map once per level (stage 1 is frozen) and keep a pool of masked pixels."""
+    K = torch.as_tensor(views["K"], device=device)
+    w2c = torch.as_tensor(views["w2c"], device=device)
+    H, W = views.sizes["H"], views.sizes["W"]
+    train = np.flatnonzero(views["train"])
+    builders = [PixelPoolBuilder(lv, cfg.pool_per_view, cfg.seed) for lv in model.levels]
+    with Progress(len(train), "stage2 render LD pools", unit="views") as prog:
+        for v in train.tolist():
+            for li, b in enumerate(builders):
+                ld = render_ld(model.gaussians, model.field, K[v:v + 1], w2c[v:v + 1], W, H, li)[0]  # [H, W, d]
+                b.add_view(ld, torch.as_tensor(rows[v, li], device=device))
+            prog.update(1)
+    return [b.finish() for b in builders]
+
+
+def run(ctx: StageContext) -> None:
+    cfg = replace(ctx.get("stage2", Stage2Config), seed=ctx.base.seed)
+    device = ctx.device
+    views = open_store(ctx.paths.store("views"), VIEWS)
+    masks = open_store(ctx.paths.store("masks"), MASKS)
+    feats = open_store(ctx.paths.store("features"), FEATURES)
+    cb = open_store(ctx.paths.store("codebook"), CODEBOOK)
+    for s in (masks, feats, cb):
+        check_same_scene(views, s)
+    model = load_stage1(ctx.paths.store("stage1"), device)
+    rows = row_index(masks, model.levels)  # [V, L, H, W] rows into features
+    data = Stage2Data(tuple(build_pools(model, views, rows, cfg, device)), feats["features"], cb["centroids"])
+    res = train_stage2(data, cfg, device, ckpt_dir=ctx.paths.checkpoints(NAME))
+    arrays, meta = decoder_states_to_arrays({r.level: r.state for r in res.levels})
+    with StoreWriter(ctx.paths.store("stage2"), STAGE2, stage=NAME, params=ctx.resolved(stage2=cfg),
+                     attrs={"scene": ctx.paths.scene, "levels": list(model.levels), "decoders": meta,
+                            "final_cos": {r.level: round(float(r.final_cos), 6) for r in res.levels}}) as w:
+        w.write("usage", np.stack([r.usage for r in res.levels]).astype(np.int64))
+        for k, a in sorted(arrays.items()):
+            w.write(k, a)
+    plots = ctx.paths.plot("stage2_curves.csv")
+    plots.parent.mkdir(parents=True, exist_ok=True)
+    with open(plots, "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["level", "step", "loss", "l_lang", "l_entropy", "cos"])
+        for r in res.levels:
+            c = r.curves
+            for i in range(len(c.step)):
+                wr.writerow([r.level, int(c.step[i]), *(f"{float(x[i]):.6f}" for x in (c.loss, c.l_lang, c.l_entropy, c.cos))])
+    with open(ctx.paths.plot("stage2_codebook_usage.csv"), "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["level", "entry", "count"])
+        for r in res.levels:
+            for j, n in enumerate(r.usage.tolist()):
+                wr.writerow([r.level, j, int(n)])
+    import shutil
+
+    shutil.rmtree(ctx.paths.checkpoints(NAME), ignore_errors=True)
+    log("[stage2] " + ", ".join(f"{r.level}: cos={r.final_cos:.3f} entropy={r.final_entropy:.3f} "
+                                f"used {int((r.usage > 0).sum())}/{len(r.usage)} entries" for r in res.levels))

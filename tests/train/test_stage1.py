@@ -1,0 +1,195 @@
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import pipeline.train.stage1_trainer as trainer_mod
+from pipeline.errors import InputError, ParamError, TrainingError
+from pipeline.models.gaussians import GAUSSIAN_KEYS
+from pipeline.train.stage1 import Stage1Config, Stage1Trainer, train_stage1
+from pipeline.train.stage1_strategy import make_strategy
+from tests.train import make_scene, one_thread  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+CPU = torch.device("cpu")
+
+
+def tiny_scene(**kw):
+    args = dict(n_views=5, W=20, H=15, eval_idx=(2,), n_points=12)
+    args.update(kw)
+    return make_scene(**args)
+
+
+def tiny_cfg(**kw) -> Stage1Config:
+    base = dict(iterations=12, feature_start=6, densify_until=0, refine_start=2, refine_every=3,
+                reset_every=10_000, sh_degree=1, sh_degree_interval=4, pe_freqs=3, field_width=16,
+                log_every=4, ckpt_every=0, random_init_points=40)
+    base.update(kw)
+    return Stage1Config(**base)
+
+
+def make_trainer(data, cfg) -> Stage1Trainer:
+    torch.manual_seed(cfg.seed)
+    return Stage1Trainer(data.validate(cfg), cfg.validate(), CPU, backend="torch")
+
+
+# ----- config / data validation -------------------------------------------------------------------------
+@pytest.mark.parametrize("field,value", [("iterations", 0), ("levels", ("s", "x")), ("levels", ()),
+                                         ("ssim_lambda", 1.5), ("field_layers", 1), ("init_opacity", 1.0),
+                                         ("random_init_depth", (2.0, 1.0)), ("batch_size", 0)])
+def test_config_validate_names_the_field(field, value):
+    with pytest.raises(ParamError, match=f"stage1.{field}"):
+        Stage1Config(**{field: value}).validate()
+
+
+def test_config_feature_start_beyond_iterations():
+    with pytest.raises(ParamError, match="stage1.feature_start"):
+        Stage1Config(iterations=10, feature_start=11).validate()
+    Stage1Config().validate()  # the paper defaults are valid
+
+
+def test_data_validate_names_the_field():
+    data, cfg = tiny_scene(), tiny_cfg()
+    with pytest.raises(InputError, match="'ld_index'"):
+        dataclasses.replace(data, ld_index=data.ld_index.astype(np.int64)).validate(cfg)
+    with pytest.raises(InputError, match="'codes'"):
+        dataclasses.replace(data, codes=data.codes[:, :8]).validate(cfg)
+    with pytest.raises(InputError, match="'train_idx'"):
+        dataclasses.replace(data, train_idx=np.array([0, 99])).validate(cfg)
+    bad = data.ld_index.copy()
+    bad[0, 0, 0, 0] = len(data.codes)
+    with pytest.raises(InputError, match="'ld_index'"):
+        dataclasses.replace(data, ld_index=bad).validate(cfg)
+
+
+# ----- densification ------------------------------------------------------------------------------------
+def _assert_in_step(tr: Stage1Trainer) -> None:
+    n = tr.n_gaussians
+    for k in GAUSSIAN_KEYS:
+        assert tr.params[k].shape[0] == n, k
+    for k, opt in tr.optimizers.items():
+        (p,) = opt.param_groups[0]["params"]
+        assert p is tr.params[k], k  # the optimizer optimises the live tensor
+        for name, v in opt.state[p].items():
+            if name != "step":
+                assert v.shape == p.shape, (k, name)
+    for k in ("grad2d", "count"):
+        v = tr.strategy_state.get(k)
+        assert v is None or v.shape[0] == n, k
+
+
+def test_densification_keeps_every_tensor_in_step():
+    data = tiny_scene()
+    # grow_grad2d ~ 0: every visible Gaussian is duplicated/split at each refine step (3, 6)
+    cfg = tiny_cfg(iterations=8, feature_start=4, densify_until=8, grow_grad2d=1e-12)
+    tr = make_trainer(data, cfg)
+    n0 = tr.n_gaussians
+    sizes = []
+    for step in range(cfg.iterations):
+        tr.train_step(step)
+        _assert_in_step(tr)
+        sizes.append(tr.n_gaussians)
+    assert sizes[-1] > n0 and len(set(sizes)) >= 3  # it grew at several refine steps
+    # sem_opacities had Adam moments (joint phase from step 4) when step 6 densified
+    st = tr.optimizers["sem_opacities"].state[tr.params["sem_opacities"]]
+    assert st["exp_avg"].shape == (tr.n_gaussians,) and st["exp_avg"].abs().sum() > 0
+
+
+def test_opacity_reset_fires_unlike_gsplat_153():
+    data, cfg = tiny_scene(), tiny_cfg(iterations=5, feature_start=5, densify_until=5, reset_every=4,
+                                       refine_start=100)
+    tr = make_trainer(data, cfg)
+    for step in range(5):
+        tr.train_step(step)
+    assert torch.sigmoid(tr.params["opacities"]).max() <= 2 * cfg.prune_opa + 1e-6
+    # the upstream strategy (fix off) leaves them alone
+    cfg2 = dataclasses.replace(cfg, fix_opacity_reset=False)
+    tr2 = make_trainer(data, cfg2)
+    assert not make_strategy(cfg2).fix_opacity_reset
+    for step in range(5):
+        tr2.train_step(step)
+    assert torch.sigmoid(tr2.params["opacities"]).max() > 2 * cfg.prune_opa
+
+
+# ----- frozen points ------------------------------------------------------------------------------------
+def test_frozen_points_keep_means_and_count():
+    data = tiny_scene()
+    cfg = tiny_cfg(iterations=10, feature_start=4, densify_until=10, grow_grad2d=1e-12, frozen_points=True)
+    res = train_stage1(data, cfg, CPU, backend="torch")
+    g = res.gaussians
+    np.testing.assert_array_equal(g["means"], data.points_xyz)  # Gaussian i is still point i
+    assert all(len(v) == len(data.points_xyz) for v in g.values())
+    assert not np.allclose(g["sem_opacities"], g["sem_opacities"][0])  # the rest did train
+    assert all(c["n_gaussians"] == len(data.points_xyz) for c in res.curves)
+
+
+# ----- divergence ---------------------------------------------------------------------------------------
+def test_nan_codes_raise_training_error_naming_l_ld():
+    data = tiny_scene()
+    data = dataclasses.replace(data, codes=np.full_like(data.codes, np.nan))
+    cfg = tiny_cfg(iterations=8, feature_start=3)
+    with pytest.raises(TrainingError, match=r"l_ld.*iteration 3"):
+        train_stage1(data, cfg, CPU, backend="torch")
+
+
+def test_nan_photometric_raises_training_error_naming_l_pho(monkeypatch):
+    real = trainer_mod.photometric_loss
+    calls = {"n": 0}
+
+    def poisoned(pred, target, lam):
+        calls["n"] += 1
+        out = real(pred, target, lam)
+        return out * float("nan") if calls["n"] == 3 else out  # the third iteration (step 2)
+
+    monkeypatch.setattr(trainer_mod, "photometric_loss", poisoned)
+    with pytest.raises(TrainingError, match=r"l_pho.*iteration 2"):
+        train_stage1(tiny_scene(), tiny_cfg(iterations=6), CPU, backend="torch")
+
+
+# ----- initialisation without sparse points -------------------------------------------------------------
+def test_no_sparse_points_random_init_in_frusta(capsys):
+    data = tiny_scene()
+    data = dataclasses.replace(data, points_xyz=np.zeros((0, 3), np.float32),
+                               points_rgb=np.zeros((0, 3), np.uint8))
+    cfg = tiny_cfg(random_init_points=64)
+    tr = make_trainer(data, cfg)
+    assert "no sparse points" in capsys.readouterr().err
+    assert tr.n_gaussians == 64
+    xyz = tr.params["means"].detach().numpy().astype(np.float64)
+    near, far = (f * tr.scene_scale for f in cfg.random_init_depth)
+    ph = np.concatenate([xyz, np.ones((64, 1))], 1)
+    inside = np.zeros(64, bool)
+    for v in range(len(data.K)):
+        cam = ph @ data.w2c[v].T.astype(np.float64)
+        z = cam[:, 2]
+        uv = cam[:, :3] @ data.K[v].T.astype(np.float64)
+        u, w = uv[:, 0] / z, uv[:, 1] / z
+        inside |= (z > near * 0.999) & (z < far * 1.001) & (u > -0.01) & (u < 20.01) & (w > -0.01) & (w < 15.01)
+    assert inside.all()
+    stats = tr.train_step(0)  # and it trains
+    assert torch.isfinite(stats.loss)
+
+
+# ----- helpers for stage 2 ------------------------------------------------------------------------------
+def test_loader_and_render_helpers_are_consistent():
+    from pipeline.train.stage1 import gaussian_ld_features, load_stage1_model, render_ld
+    from pipeline.train.stage1_eval import render_features
+
+    data = tiny_scene()
+    cfg = tiny_cfg(iterations=8, feature_start=2)
+    res = train_stage1(data, cfg, CPU, backend="torch")
+    assert set(res.metrics) >= {"psnr", "ssim", "ld_cos", "ld_cos_s", "ld_cos_m", "ld_cos_l"}
+    assert all(np.isfinite(res.metrics[k]) for k in ("psnr", "ssim", "ld_cos"))
+    g, f = load_stage1_model(res.gaussians, res.field_state, CPU)
+    feats = gaussian_ld_features(g, f)
+    assert feats.shape == (len(res.gaussians["means"]), 3, cfg.ld_dim)
+    Ks, w2c = torch.as_tensor(data.K[:2]), torch.as_tensor(data.w2c[:2])
+    with torch.no_grad():
+        m = render_ld(g, f, Ks, w2c, 20, 15, level=1, backend="torch")
+        ref = render_features(g, feats[:, 1], Ks, w2c, 20, 15, backend="torch")
+    assert m.shape == (2, 15, 20, cfg.ld_dim)
+    torch.testing.assert_close(m, ref)
