@@ -232,6 +232,12 @@ class SceneGeometry:
 
     prims: list[Primitive]
     names: dict[int, str] = field(default_factory=dict)  # object id -> name, ascending ids 1..K
+    # surfaces that get oracle masks and names (as SAM would segment them) but no label/*.json annotation
+    stuff: dict[int, str] = field(default_factory=dict)
+
+    @property
+    def all_names(self) -> dict[int, str]:
+        return {**self.names, **self.stuff}
     background: tuple[float, float, float] = (0.86, 0.88, 0.92)
     light_dir: tuple[float, float, float] = (0.45, -0.35, 0.82)
     ambient: float = 0.38

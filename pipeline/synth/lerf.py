@@ -85,7 +85,8 @@ def camera_model(cfg: SynthConfig) -> pycolmap.Camera:
 
 
 def objects_json(scene: SceneGeometry) -> dict:
-    return {"objects": [{"id": k, "name": scene.names[k]} for k in sorted(scene.names)]}
+    names = scene.all_names
+    return {"objects": [{"id": k, "name": names[k]} for k in sorted(names)]}
 
 
 def write_lerf_scene(out_dir: Path, cfg: SynthConfig) -> SynthSummary:
@@ -149,9 +150,9 @@ def scene_description(cfg: SynthConfig, scene: SceneGeometry, extra: dict | None
     """Human-readable scene.json: the config, the camera model, and every object with its primitives."""
     K = intrinsics(cfg.width, cfg.height, cfg.fx)
     objs = []
-    for oid in sorted(scene.names):
+    for oid, name in sorted(scene.all_names.items()):
         prims = [p for p in scene.prims if p.object_id == oid]
-        objs.append({"id": oid, "name": scene.names[oid],
+        objs.append({"id": oid, "name": name,
                      "primitives": [{"kind": p.kind, "center": list(p.center), "size": list(p.size),
                                      "rgb": list(p.material.rgb), "pattern": p.material.pattern} for p in prims]})
     d = {"generator": "pipeline.synth", "format_version": 1, "config": asdict(cfg),

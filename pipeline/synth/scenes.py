@@ -77,12 +77,12 @@ def _banana(x, y, oid, seed):
     return out
 
 
-def _table_and_floor() -> list[Primitive]:
-    prims = [_box((0.0, 0.0, -0.02), (0.6, 0.42, 0.02), WOOD, 0, seed=1)]
+def _table_and_floor(table_id: int = 0, floor_id: int = 0) -> list[Primitive]:
+    prims = [_box((0.0, 0.0, -0.02), (0.6, 0.42, 0.02), WOOD, table_id, seed=1)]
     for sx in (-1, 1):
         for sy in (-1, 1):
-            prims.append(_box((sx * 0.54, sy * 0.36, -0.04 - 0.36), (0.03, 0.03, 0.36), WOOD, 0, seed=2))
-    prims.append(_box((0.0, 0.0, -0.77), (4.0, 4.0, 0.01), FLOOR, 0, seed=3))
+            prims.append(_box((sx * 0.54, sy * 0.36, -0.04 - 0.36), (0.03, 0.03, 0.36), WOOD, table_id, seed=2))
+    prims.append(_box((0.0, 0.0, -0.77), (4.0, 4.0, 0.01), FLOOR, floor_id, seed=3))
     return prims
 
 
@@ -116,13 +116,15 @@ def table_scene(large: bool = False) -> SceneGeometry:
             ("green cup", [_cyl((0.46, 0.12, 0.045), 0.03, 0.045,
                                 Material((0.2, 0.55, 0.32), "noise", 0.03, 0.07, cap_rgb=(0.7, 0.55, 0.2)), 12, 22)]),
         ]
-    prims = _table_and_floor()
+    # the table and the floor are segmented (SAM would mask them) but not annotated as queries
+    n = len(objs)
+    prims = _table_and_floor(n + 1, n + 2)
     names: dict[int, str] = {}
     for k, (name, ps) in enumerate(objs, start=1):
         assert all(p.object_id == k for p in ps), name  # internal consistency of the preset, not user input
         names[k] = name
         prims += ps
-    return SceneGeometry(prims=prims, names=names)
+    return SceneGeometry(prims=prims, names=names, stuff={n + 1: "wooden table", n + 2: "tiled floor"})
 
 
 ROOM = (5.0, 4.0, 2.6)  # x, y, height

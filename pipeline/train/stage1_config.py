@@ -94,6 +94,8 @@ class Stage1Config:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 bad(name, "must be a non-negative integer")
+        if self.batch_size > 9:  # gsplat's batch scaling of Adam's beta1 = 1 - 0.1 * batch_size must stay > 0
+            bad("batch_size", "must be <= 9")
         if self.feature_start > self.iterations:
             bad("feature_start", f"must be <= iterations ({self.iterations})")
         if self.sh_degree > 4:

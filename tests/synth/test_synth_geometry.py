@@ -91,7 +91,9 @@ def test_camera_convention_and_depth() -> None:
 def test_presets(preset: str, n: int) -> None:
     scene = build_scene(preset)
     assert sorted(scene.names) == list(range(1, n + 1))
-    assert {p.object_id for p in scene.prims} - {0} == set(scene.names)
+    assert {p.object_id for p in scene.prims} - {0} == set(scene.all_names)
+    if preset.startswith("table"):  # table and floor are segmented "stuff" with ids after the objects
+        assert scene.stuff == {n + 1: "wooden table", n + 2: "tiled floor"}
     if preset.startswith("table"):
         names = list(scene.names.values())
         assert len(set(names)) == len(names)
@@ -105,5 +107,5 @@ def test_every_object_visible_somewhere() -> None:
     seen: set[int] = set()
     for cam in lerf_cameras(cfg):
         seen |= set(np.unique(render_view(scene, cam)[1]).tolist())
-    assert seen == {0} | set(scene.names)
+    assert seen == {0} | set(scene.all_names)
     assert math.isclose(cfg.fx, 96 / (2 * math.tan(math.radians(30))))

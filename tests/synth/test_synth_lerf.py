@@ -47,13 +47,14 @@ def test_layout(scene_dir: Path) -> None:
     assert masks == names
     objs = json.loads((scene_dir / "oracle" / "objects.json").read_text())
     assert list(objs) == ["objects"]
-    assert [o["id"] for o in objs["objects"]] == list(range(1, 9))
+    assert [o["id"] for o in objs["objects"]] == list(range(1, 11))  # 8 objects + table + floor
+    assert [o["name"] for o in objs["objects"]][8:] == ["wooden table", "tiled floor"]
     assert all(set(o) == {"id", "name"} for o in objs["objects"])
     assert {"red apple", "green apple", "blue mug", "red mug"} <= {o["name"] for o in objs["objects"]}
     labels = sorted(p.name for p in (scene_dir / "label").iterdir())
     assert labels == sorted([f"frame_{f:05d}.{e}" for f in CFG.label_frames() for e in ("json", "jpg")])
     desc = json.loads((scene_dir / "scene.json").read_text())
-    assert desc["config"]["n_views"] == CFG.n_views and len(desc["objects"]) == 8
+    assert desc["config"]["n_views"] == CFG.n_views and len(desc["objects"]) == 10
 
 
 def test_label_json_format_and_polygons_rasterize_back(scene_dir: Path) -> None:
@@ -75,7 +76,8 @@ def test_label_json_format_and_polygons_rasterize_back(scene_dir: Path) -> None:
             assert x1 == seg[:, 0].min() and x2 == seg[:, 0].max() and y1 == seg[:, 1].min() and y2 == seg[:, 1].max()
         ids = _read_ids(scene_dir / "oracle" / "masks" / f"{stem}.png")
         got = rasterize_objects(lab["objects"], CFG.height, CFG.width)
-        present = {names[k] for k in np.unique(ids).tolist() if k}
+        stuff = {"wooden table", "tiled floor"}  # segmented, never annotated
+        present = {names[k] for k in np.unique(ids).tolist() if k and names[k] not in stuff}
         assert set(got) == present
         for oid, name in names.items():
             if name not in got:
@@ -119,7 +121,7 @@ def test_colmap_round_trip(scene_dir: Path) -> None:
     assert ids == list(range(1, CFG.n_points + 1))
     labels = np.load(scene_dir / "oracle" / "point_labels.npy")
     assert labels.dtype == np.int32 and labels.shape == (CFG.n_points,)
-    assert set(np.unique(labels).tolist()) <= set(range(0, 9)) and (labels > 0).mean() > 0.3
+    assert set(np.unique(labels).tolist()) <= set(range(0, 11)) and (labels > 0).mean() > 0.3
     # each point's colour is the pixel it was sampled from in its observing image
     imgs = {v + 1: np.asarray(Image.open(scene_dir / "images" / f"frame_{v + 1:05d}.png")) for v in range(CFG.n_views)}
     for pid in ids[::37]:

@@ -40,7 +40,8 @@ def make_trainer(data, cfg) -> Stage1Trainer:
 # ----- config / data validation -------------------------------------------------------------------------
 @pytest.mark.parametrize("field,value", [("iterations", 0), ("levels", ("s", "x")), ("levels", ()),
                                          ("ssim_lambda", 1.5), ("field_layers", 1), ("init_opacity", 1.0),
-                                         ("random_init_depth", (2.0, 1.0)), ("batch_size", 0)])
+                                         ("random_init_depth", (2.0, 1.0)), ("batch_size", 0),
+                                         ("batch_size", 10)])
 def test_config_validate_names_the_field(field, value):
     with pytest.raises(ParamError, match=f"stage1.{field}"):
         Stage1Config(**{field: value}).validate()
