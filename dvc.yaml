@@ -165,6 +165,7 @@ stages:
         - pipeline/train
         - pipeline/models
         - pipeline/render
+        - pipeline/losses.py
         - pipeline/trained.py
         - pipeline/supervision.py
         - pipeline/store.py
@@ -203,6 +204,10 @@ stages:
         - pipeline/labels.py
         - pipeline/embedding.py
         - pipeline/encoders
+        - pipeline/maskpack.py
+        - pipeline/resume.py
+        - pipeline/scene.py
+        - pipeline/losses.py
         - pipeline/trained.py
         - pipeline/train
         - pipeline/models

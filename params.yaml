@@ -28,7 +28,7 @@ segment:
   levels: [default, s, m, l]
   sam:
     model_type: vit_h
-    checkpoint: checkpoints/sam_vit_h_4b8939.pth
+    checkpoint: data/weights/sam_vit_h_4b8939.pth
     points_per_side: 32
     points_per_batch: 64
     pred_iou_thresh: 0.7

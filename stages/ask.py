@@ -70,7 +70,7 @@ def command(scene: SceneArg, text: Annotated[str, typer.Argument(help="Free-text
     r = rel2d.cpu().numpy()
     level = int(r.max(axis=(1, 2)).argmax())
     peak = float(r.max())
-    mask2d = predict_mask(r[level]) if peak > 0.5 else np.zeros((H, W), bool)
+    mask2d = predict_mask(r[level])[0] if peak > 0.5 else np.zeros((H, W), bool)
     n_sel = int(chosen.sum())
     out = out or ctx.paths.artifacts / "ask" / sanitize_category(text)
     out.mkdir(parents=True, exist_ok=True)

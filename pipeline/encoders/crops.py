@@ -4,7 +4,8 @@ Geometry, per mask with SAM box XYWH (w = x_max - x_min, so the crop drops the m
 LangSplat): pixels outside the mask -> black; crop `img[y:y+h, x:x+w]` with int32(box); zero-pad to a square of
 side L = max(h, w) with the crop at offset (L - short) // 2 along the short side (so an odd difference puts the
 extra black row/column at the bottom/right); resize to 224x224 with cv2 INTER_LINEAR on uint8.
-A crop with no pixels (h = w = 0, where LangSplat's cv2.resize crashes) becomes an all-black 224x224 crop.
+A box with h = 0 or w = 0 (a one-row/column mask) gives an all-black crop: LangSplat's result when one side is 0,
+and its cv2.resize error when both are.
 """
 
 from __future__ import annotations
