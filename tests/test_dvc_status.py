@@ -71,6 +71,8 @@ def test_param_change_reruns_only_descendants(workspace):
         assert _ran(r.stdout) == {"stage2@demo", "query@demo", "metrics@demo"}
         assert _stale(workspace) == set()
         (workspace / "params.yaml").write_text(orig)
+        r = _dvc(workspace, "repro")  # back to the original value: restored from the run-cache
+        assert r.returncode == 0 and _stale(workspace) == set(), r.stderr[-2000:]
         _edit(workspace, ["profiles", "demo", "pca", "dim"], 8)
         assert _stale(workspace) == {"pca@demo"}
         (workspace / "params.yaml").write_text(orig)

@@ -9,7 +9,9 @@ where. fp16 weights on CUDA (LangSplat loads precision="fp16"), fp32 on CPU. Fea
 from __future__ import annotations
 
 import os
+from collections import deque
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -141,14 +143,33 @@ class OpenClipEncoder:
         """MaskEmbedder: LangSplat crops of one level's masks -> [M, dim]."""
         return self.encode_crops(mask_crops(image, level.masks, level.boxes, workers=self.crop_workers))
 
+    def _crops_prefetched(self, items: Iterable[tuple[np.ndarray, LevelMasks]], depth: int = 2) -> Iterator[np.ndarray]:
+        """Crops of each item, built in a background thread `depth` items ahead, so the CPU crops the next
+        levels while the GPU encodes."""
+        it = iter(items)
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            pending: deque = deque()
+
+            def submit() -> None:
+                nxt = next(it, None)
+                if nxt is not None:
+                    image, level = nxt
+                    pending.append(pool.submit(mask_crops, image, level.masks, level.boxes, CROP, self.crop_workers))
+
+            for _ in range(depth):
+                submit()
+            while pending:
+                crops = pending.popleft().result()
+                submit()
+                yield crops
+
     def embed_many(self, items: Iterable[tuple[np.ndarray, LevelMasks]]) -> Iterator[np.ndarray]:
         """[M_i, dim] per (image, level) item, in order; crops of consecutive items share full batches."""
         sizes: list[int] = []  # masks of the items not yet returned
         crops: list[np.ndarray] = []  # pending crops, uint8 [n, 224, 224, 3] pieces
         feats: list[np.ndarray] = []  # encoded rows not yet returned
         n_crops = n_feats = 0
-        for image, level in items:
-            c = mask_crops(image, level.masks, level.boxes, workers=self.crop_workers)
+        for c in self._crops_prefetched(items):
             sizes.append(len(c))
             crops.append(c)
             n_crops += len(c)

@@ -70,6 +70,9 @@ class Stage1Trainer:
         self.eval_idx = np.asarray(data.eval_idx, np.int64)
         self.scene_scale = scene_scale_from_cameras(np.asarray(data.w2c))
         self._perms: dict[int, np.ndarray] = {}
+        # the whole view schedule, on the device: indexing it per step needs no host->device copy (sync)
+        self.schedule = torch.as_tensor(np.stack([self.views_for_step(s) for s in range(cfg.iterations)]),
+                                        device=dev)  # [iterations, B]
 
         gen = torch.Generator().manual_seed(cfg.seed)
         near, far = (f * self.scene_scale for f in cfg.random_init_depth)
@@ -160,7 +163,7 @@ class Stage1Trainer:
 
     def train_step(self, step: int) -> StepStats:
         cfg = self.cfg
-        cams = torch.as_tensor(self.views_for_step(step), device=self.device)  # [B]
+        cams = self.schedule[step]  # [B] view indices (== views_for_step(step))
         gt = self.images[cams].float() / 255.0  # [B, H, W, 3]
         render, info = self.render_rgb(cams, min(step // cfg.sh_degree_interval, cfg.sh_degree))
         densify = self.strategy is not None and step < cfg.densify_until

@@ -82,7 +82,7 @@ def _fake_predict(predictor, only: int | None):
                       return_logits=False):
         oh, ow = predictor.original_size
         ih, iw = predictor.input_size
-        p = point_coords[:, 0, :].double() * torch.tensor([ow / iw, oh / ih], dtype=torch.float64)  # [B, 2]
+        p = point_coords[:, 0, :].double().cpu() * torch.tensor([ow / iw, oh / ih], dtype=torch.float64)  # [B, 2]
         yy, xx = torch.meshgrid(torch.arange(oh, dtype=torch.float64), torch.arange(ow, dtype=torch.float64),
                                 indexing="ij")
         d = ((xx[None] - p[:, 0, None, None]) ** 2 + (yy[None] - p[:, 1, None, None]) ** 2).sqrt()  # [B, h, w]
@@ -98,7 +98,7 @@ def _fake_predict(predictor, only: int | None):
                            0.95 - 0.2 * (obj == 0).double()], 1).float()  # [B, 3]
         if only is not None:
             logits, iou = logits[:, only:only + 1], iou[:, only:only + 1]
-        return logits, iou, None
+        return logits.to(point_coords.device), iou.to(point_coords.device), None
 
     return predict_torch
 
