@@ -22,9 +22,21 @@ from pipeline.paths import ScenePaths
 
 T = TypeVar("T")
 
-# stage modules in graph order; each defines NAME, NAMESPACES, OUTPUT_STORES and run(ctx)
-STAGE_MODULES = ("synth", "import_scene", "segment", "embed", "pca", "codebook", "stage1", "stage2", "query",
-                 "metrics")
+# command -> (stage module, one-line help), in graph order. Stage modules are imported only when their command
+# runs, so `opengaff --help` and every command start without loading torch, SAM or OpenCLIP they don't use.
+STAGES: dict[str, tuple[str, str]] = {
+    "synth": ("synth", "Generate a synthetic scene under data/scenes/<scene>."),
+    "import": ("import_scene", "Import a posed image set (LERF-OVS or ScanNet layout) into views.zarr."),
+    "segment": ("segment", "Multi-level masks per view (SAM + LangSplat's NMS, or the oracle) -> masks.zarr."),
+    "embed": ("embed", "One unit language feature per mask (OpenCLIP crops or the oracle) -> features.zarr."),
+    "pca": ("pca", "PCA 512 -> d of every mask feature -> pca.zarr."),
+    "codebook": ("codebook", "Cosine k-means codebook, N_c chosen by silhouette -> codebook.zarr."),
+    "stage1": ("stage1", "3DGS + Gaussian Feature Field with semantic opacity -> stage1.zarr."),
+    "stage2": ("stage2", "Codebook attention per level (stage 1 frozen) -> stage2.zarr."),
+    "query": ("query", "Answer the eval frames' label categories in 2D and 3D -> query.zarr."),
+    "metrics": ("metrics", "LERF-OVS 2D/3D and point metrics, pictures -> data/metrics/<scene>.json."),
+}
+STAGE_MODULES = tuple(m for m, _ in STAGES.values())
 
 
 @dataclass(frozen=True)
@@ -77,37 +89,30 @@ def make_context(name: str, namespaces: tuple[str, ...], scene: str, profile: st
     return StageContext(name, ScenePaths(root.resolve(), scene), pf, prof, base, namespaces)
 
 
-def _register(modname: str) -> None:
-    mod = importlib.import_module(f"stages.{modname}")
-    run: Callable[[StageContext], None] = mod.run
-
+def _register(name: str, modname: str, help_text: str) -> None:
     def command(scene: SceneArg, profile: ProfileOpt = None, params: ParamsOpt = Path("params.yaml"),
                 root: RootOpt = Path(".")) -> None:
+        mod = importlib.import_module(f"stages.{modname}")
         ctx = make_context(mod.NAME, tuple(mod.NAMESPACES), scene, profile, params, root)
-        run(ctx)
+        mod.run(ctx)
 
-    command.__doc__ = (mod.__doc__ or "").strip().split("\n\n")[0]
-    app.command(mod.NAME, help=command.__doc__)(command)
-
-
-def _register_all() -> None:
-    for m in STAGE_MODULES:
-        try:
-            importlib.import_module(f"stages.{m}")
-        except ModuleNotFoundError as e:  # a stage whose issue has not landed yet: no placeholder command
-            if e.name == f"stages.{m}":
-                continue
-            raise
-        _register(m)
-    try:
-        ask = importlib.import_module("stages.ask")
-        app.command("ask")(ask.command)
-    except ModuleNotFoundError as e:
-        if e.name != "stages.ask":
-            raise
+    app.command(name, help=help_text)(command)
 
 
-_register_all()
+for _name, (_mod, _help) in STAGES.items():
+    _register(_name, _mod, _help)
+
+
+@app.command("ask")
+def ask(scene: SceneArg,
+        text: Annotated[str, typer.Argument(help="Free-text query, e.g. 'red apple'")],
+        view: Annotated[str | None, typer.Option("--view", help="Image name or stem (default: first eval view)")] = None,
+        out: Annotated[Path | None, typer.Option("--out", help="Output folder (default data/artifacts/<scene>/ask/<text>)")] = None,
+        profile: ProfileOpt = None, params: ParamsOpt = Path("params.yaml"), root: RootOpt = Path(".")) -> None:
+    """Query a trained scene with free text: heatmap over the rendered view, 2D/3D masks, selected Gaussians as PLY."""
+    from stages import ask as mod
+
+    mod.ask(make_context(mod.NAME, mod.NAMESPACES, scene, profile, params, root), text, view, out)
 
 
 def main(argv: list[str] | None = None) -> None:

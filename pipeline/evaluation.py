@@ -52,14 +52,22 @@ class EvalFrame:
     view: int  # index into views.zarr
 
 
-def match_frames(label_dir: Path, names: list[str]) -> list[EvalFrame]:
-    """Label files whose frame is among the views; the others are reported by name and skipped."""
+def match_frames(label_dir: Path, names: list[str], known: set[str] | None = None) -> list[EvalFrame]:
+    """Label files whose frame is among the views; the others are reported by name and skipped.
+
+    known: the scene's object names (oracle/objects.json) when it has them; a category outside it is reported
+    (it is still evaluated: with a real text encoder any text can be queried).
+    """
     if not label_dir.is_dir():
         return []
     frames, _ = load_label_dir(label_dir)
     stems = {Path(n).stem: i for i, n in enumerate(names)}
     out = []
     for fr in frames:
+        for c in fr.categories if known is not None else ():
+            if c.category not in known:
+                log(f"warning: {fr.source or fr.frame_name}: category {c.category!r} is not an object of the scene "
+                    "(oracle/objects.json); evaluated anyway")
         if fr.stem not in stems:
             log(f"warning: {fr.source or fr.frame_name}: frame {fr.stem!r} is not among the imported views; skipped")
             continue

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
 
 import numpy as np
 import torch
-import typer
 
-from pipeline.cli import ParamsOpt, RootOpt, SceneArg, ProfileOpt, make_context
+from pipeline.cli import StageContext
 from pipeline.embedding import EmbedConfig, make_text_encoder
 from pipeline.errors import InputError
 from pipeline.evaluation import QueryConfig
@@ -27,14 +25,11 @@ NAME = "ask"
 NAMESPACES = ("query", "embed")
 
 
-def command(scene: SceneArg, text: Annotated[str, typer.Argument(help="Free-text query, e.g. 'red apple'")],
-            view: Annotated[str | None, typer.Option("--view", help="Image name or stem to render (default: first eval view)")] = None,
-            out: Annotated[Path | None, typer.Option("--out", help="Output folder (default data/artifacts/<scene>/ask/<text>)")] = None,
-            profile: ProfileOpt = None, params: ParamsOpt = Path("params.yaml"), root: RootOpt = Path(".")) -> None:
-    """Query a trained scene with free text: heatmap over the rendered view, 2D and 3D masks, selected Gaussians."""
+def ask(ctx: StageContext, text: str, view: str | None, out: Path | None) -> None:
+    """Answer one free-text query (the CLI's `opengaff ask`)."""
     from pipeline.viz import heatmap_overlay, mask_overlay, save_png
 
-    ctx = make_context(NAME, NAMESPACES, scene, profile, params, root)
+    scene = ctx.paths.scene
     cfg, embed = ctx.get("query", QueryConfig), ctx.get("embed", EmbedConfig)
     if not text.strip():
         raise InputError("ask: the query text is empty")

@@ -28,7 +28,9 @@ def run(ctx: StageContext) -> None:
     levels, decoders, _ = load_decoders(ctx.paths.store("stage2"), device)
     text = make_text_encoder(embed, ctx.base.seed, device)
     names = views.names("names")
-    frames = match_frames(ctx.paths.scene_dir / "label", names)
+    objects = ctx.paths.scene_dir / "oracle" / "objects.json"
+    known = set(read_objects(ctx.paths.scene_dir).values()) if objects.is_file() else None
+    frames = match_frames(ctx.paths.scene_dir / "label", names, known)
     H, W = views.sizes["H"], views.sizes["W"]
     answers = answer_frames(model, decoders, text, frames, views["K"], views["w2c"], (H, W), cfg, device)
     lists = []

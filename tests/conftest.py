@@ -10,6 +10,11 @@ os.environ.setdefault("OPENGAFF_PLAIN_PROGRESS", "1")
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 
 import pytest
+import torch
+
+# The small ops of the CPU rasterizer and the tiny test models lose more to thread hand-offs than they gain on a
+# 2-core machine (measured: a 300-iteration stage-1 test took 6.8 s with 1 thread, 198 s with 2 under load).
+torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(config, items):

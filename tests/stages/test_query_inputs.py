@@ -1,0 +1,46 @@
+"""Bad label input is reported by file name and the rest of the evaluation still runs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipeline.errors import InputError
+from pipeline.evaluation import match_frames
+
+
+def _label(path, name, objects, w=40, h=30):
+    path.write_text(json.dumps({"info": {"name": name, "width": w, "height": h}, "objects": objects}))
+
+
+def _obj(cat, poly):
+    xs, ys = [p[0] for p in poly], [p[1] for p in poly]
+    return {"category": cat, "bbox": [min(xs), min(ys), max(xs), max(ys)], "segmentation": poly}
+
+
+def test_unknown_frame_missing_category_and_out_of_bounds(tmp_path, capsys):
+    d = tmp_path / "label"
+    d.mkdir()
+    _label(d / "frame_00001.json", "frame_00001.jpg", [_obj("red apple", [[2, 2], [10, 2], [10, 9]]),
+                                                       _obj("purple giraffe", [[20, 20], [30, 20], [30, 28]])])
+    _label(d / "frame_00002.json", "frame_00002.jpg", [_obj("red apple", [[30, 20], [60, 20], [60, 40]])])
+    _label(d / "frame_00099.json", "frame_00099.jpg", [_obj("red apple", [[2, 2], [10, 2], [10, 9]])])
+    names = ["frame_00001.png", "frame_00002.png", "frame_00003.png"]
+    frames = match_frames(d, names, known={"red apple", "green apple"})
+    err = capsys.readouterr().err
+    assert [f.view for f in frames] == [0, 1]  # frame 99 skipped, the others evaluated
+    assert "frame_00099.json: frame 'frame_00099' is not among the imported views; skipped" in err
+    assert "frame_00001.json: category 'purple giraffe' is not an object of the scene" in err
+    assert "frame_00002.json: objects[0].segmentation" in err and "leaves the image, clipped" in err
+    assert frames[1].labels.categories[0].mask[20:, 30:].sum() > 0  # clipped, still used
+
+
+def test_wrong_types_are_an_error_naming_file_and_field(tmp_path):
+    d = tmp_path / "label"
+    d.mkdir()
+    (d / "frame_00001.json").write_text(json.dumps({"info": {"name": "frame_00001.jpg", "width": 40, "height": 30},
+                                                    "objects": [{"category": 3, "bbox": [0, 0, 1, 1],
+                                                                 "segmentation": [[0, 0], [1, 0], [1, 1]]}]}))
+    with pytest.raises(InputError, match=r"frame_00001\.json.*objects\[0\]\.category"):
+        match_frames(d, ["frame_00001.png"])
