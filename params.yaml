@@ -5,11 +5,21 @@
 
 scenes:
   demo: demo
+  demo_scannet: scannet_demo
 
 # Synthetic scenes the `synth` stage generates under data/scenes/<name> (see pipeline/synth.py SynthConfig).
 synth:
   demo:
     kind: lerf
+  demo_scannet:  # a ScanNet-layout room (color/, pose/, intrinsic/, *_vh_clean_2(.labels).ply), NYU40 labels
+    kind: scannet
+    objects: room
+    n_views: 200
+    width: 96
+    height: 72
+    fov_x_deg: 70.0
+    n_points: 20000
+    eval_frames: []
 
 base:
   seed: 0
@@ -155,4 +165,38 @@ profiles:
       log_every: 20
       ckpt_every: 100
     query: {}
+    metrics: {}
+  scannet_demo:  # the ScanNet point protocol on CPU: frozen points (Gaussian i = vertex i), oracle backends
+    base: {}
+    import:
+      frame_skip: 20
+    segment:
+      backend: oracle
+      levels: [default, s, m, l]
+    embed:
+      backend: oracle
+      oracle_noise: 0.3
+    pca: {}
+    codebook:
+      k_min: 4
+      k_max: 16
+    stage1:
+      iterations: 300
+      feature_start: 100
+      densify_until: 0
+      frozen_points: true
+      levels: [default]
+      reset_every: 100000
+      sh_degree: 1
+      sh_degree_interval: 100
+      log_every: 20
+      ckpt_every: 100
+    stage2:
+      iterations: 300
+      n_pixels: 4096
+      pool_per_view: 8192
+      log_every: 20
+      ckpt_every: 100
+    query:
+      point_level: default
     metrics: {}

@@ -160,15 +160,22 @@ def parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto (CUDA when present) | cpu | cuda | cuda:N")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for <bench>.json (default bench/out)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: 1 with --smoke, else torch's)")
     return p
 
 
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
+def setup(args: argparse.Namespace) -> torch.device:
+    """The device, and torch's CPU threads: 1 in smoke runs, because a busy machine (tests running beside us)
+    makes OpenMP's spinning threads 10-20x slower than one thread (measured on the 2-core CI machine)."""
+    threads = args.threads or (1 if args.smoke else None)
+    if threads:
+        torch.set_num_threads(threads)
+    args.threads = torch.get_num_threads()
+    if args.device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
+    dev = torch.device(args.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit(f"--device {name}: no CUDA device is available")
+        raise SystemExit(f"--device {args.device}: no CUDA device is available")
     return dev
 
 
@@ -202,13 +209,14 @@ class Report:
     def as_dict(self) -> dict[str, Any]:
         cmd = [Path(sys.executable).name, "-m", f"bench.{self.bench}", *self.argv]
         return {"bench": self.bench, "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-                "command": shlex.join(cmd), "cwd": str(Path.cwd()), "device": str(self.device),
+                "command": shlex.join(cmd), "cwd": str(Path.cwd()), "device": str(self.device), "torch_threads": torch.get_num_threads(),
                 "hardware": hardware(self.device), "versions": versions(), "git": git_commit(),
                 "config": self.config, "results": self.results}
 
     def table(self) -> str:
         hw = hardware(self.device)
-        where = hw["gpu"] or f"CPU: {hw['cpu']} ({hw['cpu_count']} cores)"
+        where = hw["gpu"] or (f"CPU: {hw['cpu']} ({hw['cpu_count']} cores, {torch.get_num_threads()} torch threads, "
+                              f"load {hw['load_avg_1m']})")
         lines = [f"## bench/{self.bench}.py on {where}", "",
                  "| what | value | unit | target | note |", "|---|---|---|---|---|"]
         for r in self.rows:

@@ -27,7 +27,7 @@ if __package__ in (None, ""):  # `python bench/e2e.py` as well as `python -m ben
 import torch
 import yaml
 
-from bench.common import ROOT, Report, parser, peak_memory, pick_device, wall
+from bench.common import ROOT, Report, parser, peak_memory, setup, wall
 from pipeline.synth import SynthConfig, write_lerf_scene
 
 PREP = ("import_scene", "segment", "embed", "pca", "codebook")
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--views", type=int, default=None, help="override the scene's view count (default 200)")
     p.add_argument("--stages", default="stage1,stage2", help="timed stages, in order (stage1,stage2[,query])")
     args = p.parse_args(argv)
-    device = pick_device(args.device)
+    device = setup(args)
     root = (args.root or ROOT / "bench" / "out" / ("e2e_smoke" if args.smoke else "e2e")).resolve()
     scene, params, prep = prepare(root, args.smoke, args.seed, args.views, device)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]

@@ -23,7 +23,7 @@ if __package__ in (None, ""):
 import numpy as np
 import torch
 
-from bench.common import Report, lerf_cameras_np, parser, peak_memory, pick_device, time_fn
+from bench.common import Report, lerf_cameras_np, parser, peak_memory, setup, time_fn
 from pipeline.losses import photometric_loss
 from pipeline.models.gaussians import GAUSSIAN_KEYS
 from pipeline.train.stage1 import Stage1Config, Stage1Data, Stage1Trainer
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--iters", type=int, default=None, help="timed steps per repeat (default 50; smoke 2)")
     p.add_argument("--full", action="store_true", help="also time a full stage-1 run on bench/e2e's scene")
     args = p.parse_args(argv)
-    dev = pick_device(args.device)
+    dev = setup(args)
     n = args.gaussians or (1500 if args.smoke else 1_000_000)
     W, H = (int(v) for v in (args.size or ("48x36" if args.smoke else "988x731")).split("x"))
     views = args.views or (3 if args.smoke else 16)

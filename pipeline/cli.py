@@ -78,8 +78,20 @@ ParamsOpt = Annotated[Path, typer.Option("--params", help="Parameters file")]
 RootOpt = Annotated[Path, typer.Option("--root", help="Project root holding data/")]
 
 
+def _configure_threads() -> None:
+    """One torch thread by default (OPENGAFF_THREADS overrides): the CPU rasterizer's small ops lose more to
+    thread hand-offs than they gain (stage-1 test: 6.8 s on 1 thread vs 198 s on 2 under load), and a fixed count
+    keeps CPU results bit-identical from run to run."""
+    n = os.environ.get("OPENGAFF_THREADS", "1")
+    if n.isdigit() and int(n) > 0:
+        import torch
+
+        torch.set_num_threads(int(n))
+
+
 def make_context(name: str, namespaces: tuple[str, ...], scene: str, profile: str | None, params: Path,
                  root: Path) -> StageContext:
+    _configure_threads()
     pf = ParamsFile.load(params)
     prof = profile or pf.profile_of(scene)
     base = pf.base(prof)

@@ -130,8 +130,11 @@ def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray,
 
 @torch.no_grad()
 def classify_points(model, decoders, levels: list[str], text, classes: ClassList, points_xyz: np.ndarray,
-                    cfg: QueryConfig, frozen: bool, device) -> np.ndarray:
-    """Predicted raw class id (from `classes.ids`) of every ground-truth point; 0 = ignored (low opacity)."""
+                    cfg: QueryConfig, frozen: bool, device) -> tuple[np.ndarray, np.ndarray]:
+    """-> (predicted raw class id from `classes.ids` per ground-truth point, ignore bool [P]).
+
+    With frozen points the protocol excludes points whose Gaussian has sigmoid(opacity) < 0.1 (ignore = True);
+    otherwise no point is ignored and only Gaussians above that opacity are candidates for the nearest one."""
     if cfg.point_level not in levels:
         raise ParamError(f"point_level: {cfg.point_level!r} is not a trained level ({levels})")
     li = levels.index(cfg.point_level)
@@ -144,11 +147,12 @@ def classify_points(model, decoders, levels: list[str], text, classes: ClassList
     if frozen:
         if len(ids) != len(points_xyz):
             raise InputError(f"frozen points: {len(ids)} Gaussians but {len(points_xyz)} ground-truth points")
-        return np.where(keep, ids, 0).astype(np.int32)
+        return ids.astype(np.int32), ~keep
+    none = np.zeros(len(points_xyz), bool)
     if not keep.any():
-        return np.zeros(len(points_xyz), np.int32)
+        return np.zeros(len(points_xyz), np.int32), none
     from scipy.spatial import cKDTree
 
     tree = cKDTree(g["means"].detach().cpu().numpy()[keep])
     _, nn = tree.query(points_xyz, k=1)
-    return ids[keep][nn].astype(np.int32)
+    return ids[keep][nn].astype(np.int32), none

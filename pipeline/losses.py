@@ -79,6 +79,51 @@ def ld_loss_terms(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor)
     return loss, mean_cos
 
 
+def mask_contrastive_loss(feats: torch.Tensor, ids: torch.Tensor, valid: torch.Tensor,
+                          temperature: float = 0.1) -> torch.Tensor:
+    """Supervised-contrastive loss (Khosla et al. 2020) over mask identities: the "w/o LD supervision" term.
+
+    feats [P, d] rendered LD features of P sampled pixels, ids [P] their mask id (any integer; equal = same
+    mask), valid [P] bool (pixels without a mask take no part). With z = feats / |feats| and s_ij = z_i.z_j / t:
+        L = mean over anchors i with >= 1 positive of  -1/|P(i)| sum_{p in P(i)} log( exp(s_ip) / sum_{a != i} exp(s_ia) )
+    where a ranges over the valid pixels other than i, P(i) = {p valid, p != i, ids_p = ids_i}. It pulls the
+    features of one mask together and pushes different masks apart, and never looks at a code: only the ids.
+    0 (graph kept) when no anchor has a positive. Dense [P, P]; P is a few thousand.
+    """
+    z = F.normalize(feats, dim=-1, eps=1e-8)  # [P, d]
+    s = z @ z.T / temperature  # [P, P]
+    P = len(z)
+    eye = torch.eye(P, dtype=torch.bool, device=z.device)
+    pair = valid[:, None] & valid[None, :] & ~eye  # [P, P] candidates a != i
+    # a huge finite negative, not -inf: exp() of it is exactly 0 next to any real logit, and a row without any
+    # candidate stays finite (its gradient would be NaN through logsumexp of all -inf)
+    s = s.masked_fill(~pair, torch.finfo(s.dtype).min / 4)
+    log_den = torch.logsumexp(s, dim=1, keepdim=True)  # [P, 1]
+    pos = pair & (ids[:, None] == ids[None, :])  # [P, P]
+    n_pos = pos.sum(1)  # [P]
+    log_prob = (s - log_den).masked_fill(~pos, 0.0)  # [P, P], finite on positives
+    per_anchor = -log_prob.sum(1) / n_pos.clamp_min(1)  # [P]
+    has = (n_pos > 0).to(feats.dtype)
+    return (per_anchor * has).sum() / has.sum().clamp_min(1.0)
+
+
+def mask_contrastive_loss_reference(feats: torch.Tensor, ids: torch.Tensor, valid: torch.Tensor,
+                                    temperature: float = 0.1) -> torch.Tensor:
+    """Loop form of `mask_contrastive_loss` (tests only)."""
+    z = F.normalize(feats, dim=-1, eps=1e-8)
+    terms = []
+    for i in range(len(z)):
+        if not valid[i]:
+            continue
+        others = [a for a in range(len(z)) if a != i and valid[a]]
+        positives = [p for p in others if ids[p] == ids[i]]
+        if not positives:
+            continue
+        den = torch.logsumexp(torch.stack([z[i] @ z[a] / temperature for a in others]), 0)
+        terms.append(-torch.stack([z[i] @ z[p] / temperature - den for p in positives]).mean())
+    return torch.stack(terms).mean() if terms else feats.sum() * 0.0
+
+
 def ld_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """L_LD (see `ld_loss_terms`)."""
     return ld_loss_terms(pred, target, valid)[0]

@@ -66,6 +66,8 @@ STAGE1 = Schema("stage1", 1, (
     Field("sh0", "float32", ("N", 1, 3)),
     Field("shN", "float32", ("N", "S", 3)),
     Field("sem_opacities", "float32", ("N",)),  # logits of the separate semantic opacity
+    # feature_source = per_gaussian ("w/o GFF"): each Gaussian's own LD features, and then no field.* arrays
+    Field("ld_features", "float32", ("N", "L", "d"), optional=True),
 ), attrs=("scene", "levels", "scene_scale"), prefixes=("field.",))  # field.<name>: the feature field's weights
 
 STAGE2 = Schema("stage2", 1, (
@@ -87,6 +89,7 @@ QUERY = Schema("query", 1, (
     Field("max_rel3d", "float32", ("Q",)),
     Field("boxes", "float32", ("B", 4)),  # x1 y1 x2 y2 of every GT box, box_pair = its pair
     Field("box_pair", "int32", ("B",)),
-    Field("point_gt", "int32", ("P",), optional=True),  # raw label id per ground-truth point
+    Field("point_xyz", "float32", ("P", 3), optional=True),
+    Field("point_gt", "int32", ("P",), optional=True),  # raw label id per GT point, 0 where ignored (opacity filter)
     Field("point_pred", "int32", ("T", "P"), optional=True),  # predicted raw id per class list (attrs class_lists)
 ), attrs=("scene", "levels"))

@@ -124,3 +124,22 @@ def write_pictures(folder: Path, q, pairs: list[PairScore]) -> int:
             n += 1
     log(f"[metrics] wrote {n} eval pictures to {folder}")
     return n
+
+
+def write_point_plys(folder: Path, q) -> list[Path]:
+    """Coloured point clouds of predicted and ground-truth classes per class list (same palette; grey = ignored)."""
+    from pipeline.models.ply import write_point_ply
+    from pipeline.viz import label_colors
+
+    if "point_pred" not in q:
+        return []
+    folder.mkdir(parents=True, exist_ok=True)
+    xyz, gt, out = q["point_xyz"], q["point_gt"], []
+    for t, cl in enumerate(q.attrs["class_lists"]):
+        classes = ClassList(cl["name"], tuple(cl["ids"]), tuple(cl["names"]))
+        pal = np.concatenate([np.full((1, 3), 128, np.uint8), label_colors(classes.n_classes)], 0)  # 0 = ignored
+        for kind, lab in (("pred", classes.remap(q["point_pred"][t])), ("gt", classes.remap(gt))):
+            path = folder / f"points_{sanitize_category(cl['name'])}_{kind}.ply"
+            write_point_ply(path, xyz, pal[lab], {"label": lab.astype(np.int32)})
+            out.append(path)
+    return out

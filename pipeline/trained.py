@@ -23,7 +23,7 @@ class Stage1Model:
 
 def load_stage1(path, device) -> Stage1Model:
     s = open_store(path, STAGE1)
-    arrays = {f.name: s[f.name] for f in STAGE1.fields}
+    arrays = {f.name: s[f.name] for f in STAGE1.fields if not f.optional or f.name in s}
     g, f = load_stage1_model(arrays, s.prefixed("field."), device=device, source=str(path))
     return Stage1Model(g, f, tuple(s.attrs["levels"]), float(s.attrs["scene_scale"]))
 

@@ -8,7 +8,8 @@ import shutil
 from pipeline.cli import StageContext
 from pipeline.progress import log
 from pipeline.schemas import QUERY
-from pipeline.scoring import MetricsConfig, score_pairs, score_points, summary, write_pair_csv, write_pictures
+from pipeline.scoring import (MetricsConfig, score_pairs, score_points, summary, write_pair_csv, write_pictures,
+                              write_point_plys)
 from pipeline.store import open_store
 
 NAME = "metrics"
@@ -32,6 +33,7 @@ def run(ctx: StageContext) -> None:
         write_pictures(pics, q, pairs)
     else:
         pics.mkdir(parents=True, exist_ok=True)
+    write_point_plys(pics, q)
     parts = []
     if "lerf2d" in res:
         parts.append(f"2D mIoU {res['lerf2d']['miou']:.3f} loc {res['lerf2d']['loc_acc']:.3f}")

@@ -41,8 +41,10 @@ def run(ctx: StageContext) -> None:
             objs = read_objects(ctx.paths.scene_dir)
             lists = [scene_classes(sorted(objs.items()))]
     frozen = bool(open_store(ctx.paths.store("stage1"), STAGE1).attrs["params"]["stage1"]["frozen_points"])
-    preds = [classify_points(model, decoders, levels, text, cl, views["points_xyz"], cfg, frozen, device)
-             for cl in lists]
+    results = [classify_points(model, decoders, levels, text, cl, views["points_xyz"], cfg, frozen, device)
+               for cl in lists]
+    preds = [p for p, _ in results]
+    ignore = results[0][1] if results else None  # the same opacity filter for every class list
     Hl, Wl = (frames[0].labels.height, frames[0].labels.width) if frames else (H, W)
     cat = lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt)  # noqa: E731
     pair_frame = [np.full(len(a.categories), i, np.int32) for i, a in enumerate(answers)]
@@ -69,7 +71,8 @@ def run(ctx: StageContext) -> None:
         w.write("boxes", cat(boxes, (0, 4), np.float32))
         w.write("box_pair", cat(box_pair, (0,), np.int32))
         if lists:
-            w.write("point_gt", views["point_labels"].astype(np.int32))
+            w.write("point_xyz", views["points_xyz"])
+            w.write("point_gt", np.where(ignore, 0, views["point_labels"]).astype(np.int32))
             w.write("point_pred", np.stack(preds).astype(np.int32))
     log(f"[query] {sum(len(a.categories) for a in answers)} (frame, category) pairs over {len(frames)} frames; "
         f"{len(lists)} point class list(s)")

@@ -48,7 +48,9 @@ def run(ctx: StageContext) -> None:
     params = ctx.resolved(stage1=cfg)
     with StoreWriter(ctx.paths.store("stage1"), STAGE1, stage=NAME, params=params,
                      attrs={"scene": ctx.paths.scene, "levels": list(res.levels), "scene_scale": res.scene_scale,
-                            "ld_dim": cfg.ld_dim, "iterations": res.iterations_done}) as w:
+                            "ld_dim": cfg.ld_dim, "iterations": res.iterations_done,
+                            "feature_source": cfg.feature_source, "ld_supervision": cfg.ld_supervision,
+                            "semantic_opacity": cfg.semantic_opacity}) as w:
         for k, a in res.gaussians.items():
             w.write(k, a)
         for k, a in sorted(res.field_state.items()):

@@ -50,6 +50,20 @@ def test_benchmark_metrics(demo):
 
 
 @pytest.mark.slow
+def test_scannet_point_benchmark(demo):
+    """The synthetic ScanNet-layout room through the frozen-point protocol (19/15/10 NYU40 lists)."""
+    m = json.loads((demo / "data" / "metrics" / "demo_scannet.json").read_text())
+    # measured: mIoU 0.51, mAcc 0.52 on all three lists (the room's classes wall/floor/bed/chair/table/door are in
+    # all of them); wall and floor are easy, the small chairs and the table are the errors
+    for n in (19, 15, 10):
+        pm = m["points"][f"scannet{n}"]
+        assert pm["miou"] >= 0.40 and pm["macc"] >= 0.40, pm
+    assert set(m["points"]["scannet10"]["per_class"]) == {"wall", "floor", "bed", "chair", "table", "door"}
+    art = demo / "data" / "artifacts" / "demo_scannet" / "pictures"
+    assert (art / "points_scannet19_pred.ply").is_file() and (art / "points_scannet19_gt.ply").is_file()
+
+
+@pytest.mark.slow
 def test_attention_commutes_with_rasterization(demo):
     """Attention of the rendered LD map vs rendering of per-Gaussian attended features, on a demo eval view.
 

@@ -115,3 +115,25 @@ class GaussianFeatureField(nn.Module):
             raise InputError(f"{source}: field arrays do not match the architecture ({str(e).splitlines()[0]})") \
                 from None
         return field.to(device)
+
+
+class PerGaussianFeatures(nn.Module):
+    """Stand-in for the field in the "w/o Gaussian Feature Field" ablation (stage1.feature_source =
+    per_gaussian): the LD features are an independent learnable tensor `ld_features` [N, L, d] in the Gaussian
+    ParameterDict (so densification keeps it in step), and this module owns no weights. It only records L and d,
+    so code that takes "a field" (`render_ld`, `gaussian_ld_features`) dispatches on its type and reads the
+    Gaussians' own features instead of calling an MLP (`pipeline.train.stage1_eval.ld_features_of`)."""
+
+    def __init__(self, n_levels: int = 3, dim: int = 16):
+        super().__init__()
+        self.n_levels, self.dim = int(n_levels), int(dim)
+
+    def set_bounds(self, means: torch.Tensor, q: float = 0.01, pad: float = 0.05) -> None:
+        """No box to fit: kept so the trainer treats both feature sources alike."""
+
+    def features(self, ld_features: torch.Tensor, level: int | None = None) -> torch.Tensor:
+        """[N, L, d] -> all levels, or [N, d] for one `level`."""
+        return ld_features if level is None else ld_features[:, level]
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        return {}  # nothing to store: the features are per-Gaussian arrays

@@ -21,6 +21,14 @@ from pipeline.progress import log
 
 SH_C0 = 0.28209479177387814
 GAUSSIAN_KEYS = ("means", "quats", "scales", "opacities", "sh0", "shN", "sem_opacities")
+# Per-Gaussian tensors present only in some configurations: ld_features [N, L, d] (the "w/o GFF" ablation's
+# independent LD feature per Gaussian, stage1.feature_source = per_gaussian).
+OPTIONAL_KEYS = ("ld_features",)
+
+
+def param_keys(params) -> tuple[str, ...]:  # noqa: ANN001 - any mapping of per-Gaussian tensors
+    """GAUSSIAN_KEYS plus the optional keys present in `params`, in a fixed order."""
+    return GAUSSIAN_KEYS + tuple(k for k in OPTIONAL_KEYS if k in params)
 
 
 def rgb_to_sh(rgb: torch.Tensor) -> torch.Tensor:
@@ -139,12 +147,12 @@ def _to_params(tensors: dict[str, torch.Tensor], frozen_means: bool,
         # clone: the Parameter must never alias the caller's numpy arrays (Adam updates it in place)
         k: torch.nn.Parameter(tensors[k].to(device=device, dtype=torch.float32).clone(),
                               requires_grad=not (frozen_means and k == "means"))
-        for k in GAUSSIAN_KEYS})
+        for k in param_keys(tensors)})
 
 
 def gaussians_to_numpy(params: torch.nn.ParameterDict) -> dict[str, np.ndarray]:
     """The raw parameters as float32 numpy arrays (what stage 1 stores)."""
-    return {k: params[k].detach().cpu().numpy().astype(np.float32, copy=True) for k in GAUSSIAN_KEYS}
+    return {k: params[k].detach().cpu().numpy().astype(np.float32, copy=True) for k in param_keys(params)}
 
 
 def gaussians_from_numpy(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
@@ -160,4 +168,8 @@ def gaussians_from_numpy(arrays: dict[str, np.ndarray], device: torch.device | s
         shape_ok = a.shape[1:] == want[k] if k in want else (a.ndim == 3 and a.shape[2] == 3)
         if len(a) != n or not shape_ok:
             raise InputError(f"{source}: Gaussian field '{k}' has shape {tuple(a.shape)}, expected {n} rows")
-    return _to_params({k: torch.as_tensor(np.asarray(arrays[k])) for k in GAUSSIAN_KEYS}, frozen_means, device)
+    if "ld_features" in arrays and (arrays["ld_features"].ndim != 3 or len(arrays["ld_features"]) != n):
+        raise InputError(f"{source}: Gaussian field 'ld_features' has shape {tuple(arrays['ld_features'].shape)}, "
+                         f"expected [{n}, L, d]")
+    return _to_params({k: torch.as_tensor(np.asarray(arrays[k])) for k in param_keys(arrays)}, frozen_means,
+                      device)

@@ -70,7 +70,7 @@ def _evaluate(tr: Stage1Trainer) -> dict[str, float]:
         return {}
     m = evaluate_views(tr.params, tr.field, tr.images, tr.Ks, tr.w2c, tr.ld_index, tr.codes, views,
                        tr.cfg.levels, near_plane=tr.cfg.near_plane, far_plane=tr.cfg.far_plane,
-                       backend=tr.backend, bf16=tr.cfg.field_bf16)
+                       backend=tr.backend, bf16=tr.cfg.field_bf16, semantic_opacity=tr.cfg.semantic_opacity)
     m["n_gaussians"] = float(tr.n_gaussians)
     return m
 
@@ -127,8 +127,11 @@ def train_stage1(data: Stage1Data, cfg: Stage1Config, device: torch.device, ckpt
         if ckpt_path is not None and end > start:
             save(end)
         metrics = _evaluate(tr)
+    gaussians = gaussians_to_numpy(tr.params)
+    if not cfg.semantic_opacity:  # "w/o semantic opacity": the stored model renders LD with the appearance opacity
+        gaussians["sem_opacities"] = gaussians["opacities"].copy()
     return Stage1Result(
-        gaussians=gaussians_to_numpy(tr.params), field_state=tr.field.state_arrays(), curves=curves,
+        gaussians=gaussians, field_state=tr.field.state_arrays(), curves=curves,
         eval_curves=eval_curves, metrics=metrics, work_done=max(0, end - start),
         iterations_done=max(start, end), scene_scale=tr.scene_scale, levels=tuple(cfg.levels),
     )  # fmt: skip

@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -68,6 +69,17 @@ class Stage1Config:
     levels: tuple[str, ...] = ("s", "m", "l")
     ld_dim: int = 16
     field_bf16: bool = True  # bf16 autocast for the field MLP on CUDA (ignored on CPU, which stays fp32)
+    # ablation switches (paper §4); the defaults are the full method
+    # "contrastive" (w/o LD supervision): supervised-contrastive loss over SAM mask ids on the rendered LD map
+    # instead of L_LD against the PCA codes (pipeline.losses.mask_contrastive_loss), weighted by lambda_ld
+    ld_supervision: Literal["ld", "contrastive"] = "ld"
+    contrastive_temperature: float = 0.1
+    contrastive_pixels: int = 4096  # pixels sampled per step (uniformly, with replacement; unmasked ones dropped)
+    # "per_gaussian" (w/o Gaussian Feature Field): an independent learnable LD feature per Gaussian
+    feature_source: Literal["field", "per_gaussian"] = "field"
+    ld_features_lr: float = 2.5e-3  # Adam lr of the per-Gaussian LD features (LangSplat's language-feature lr)
+    # False (w/o semantic opacity): LD features rasterized with the appearance opacity; no alpha^s is learned
+    semantic_opacity: bool = True
     # batching, init, bookkeeping
     batch_size: int = 1
     frozen_points: bool = False
@@ -85,7 +97,8 @@ class Stage1Config:
             raise ParamError(f"stage1.{name}: {why} (got {getattr(self, name)!r})")
 
         for name in ("iterations", "refine_every", "reset_every", "sh_degree_interval", "pe_freqs",
-                     "field_width", "field_layers", "ld_dim", "batch_size", "random_init_points", "log_every"):
+                     "field_width", "field_layers", "ld_dim", "batch_size", "random_init_points", "log_every",
+                     "contrastive_pixels"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 bad(name, "must be a positive integer")
@@ -103,7 +116,7 @@ class Stage1Config:
         if self.field_layers < 2:
             bad("field_layers", "must be >= 2 (input and output layer)")
         for name in ("means_lr", "scales_lr", "quats_lr", "opacities_lr", "sh0_lr", "shN_lr", "sem_opacities_lr",
-                     "field_lr", "init_scale", "near_plane"):
+                     "field_lr", "init_scale", "near_plane", "contrastive_temperature", "ld_features_lr"):
             v = getattr(self, name)
             if not _finite_number(v) or v <= 0:
                 bad(name, "must be a positive number")
@@ -130,7 +143,12 @@ class Stage1Config:
         if (not isinstance(d, (tuple, list)) or len(d) != 2 or not all(_finite_number(x) for x in d)
                 or not 0 < d[0] < d[1]):
             bad("random_init_depth", "must be (near, far) with 0 < near < far")
-        for name in ("absgrad", "revised_opacity", "fix_opacity_reset", "field_bf16", "frozen_points"):
+        if self.ld_supervision not in ("ld", "contrastive"):
+            bad("ld_supervision", "must be 'ld' or 'contrastive'")
+        if self.feature_source not in ("field", "per_gaussian"):
+            bad("feature_source", "must be 'field' or 'per_gaussian'")
+        for name in ("absgrad", "revised_opacity", "fix_opacity_reset", "field_bf16", "frozen_points",
+                     "semantic_opacity"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a boolean")
         return self

@@ -1,7 +1,8 @@
 """Rendering helpers shared by stage-1 training, its evaluation, stage 2 and the queries.
 
 `gaussians` is anything mapping the GAUSSIAN_KEYS to raw tensors (the training ParameterDict, or one rebuilt
-by `load_stage1_model` from the stored arrays).
+by `load_stage1_model` from the stored arrays). `field` is a GaussianFeatureField, or a PerGaussianFeatures
+(the "w/o GFF" ablation), in which case the LD features are `gaussians["ld_features"]` [N, L, d].
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from pipeline.errors import InputError
 from pipeline.losses import psnr, ssim
-from pipeline.models.field import GaussianFeatureField
+from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.models.gaussians import gaussians_from_numpy
 from pipeline.render import rasterize
 
@@ -41,11 +43,13 @@ def render_rgb(gaussians: Mapping[str, Tensor], Ks: Tensor, w2c: Tensor, width: 
 
 def render_features(gaussians: Mapping[str, Tensor], feats: Tensor, Ks: Tensor, w2c: Tensor, width: int,
                     height: int, *, near_plane: float = 0.01, far_plane: float = 1e10,
-                    backend: str = "auto") -> Tensor:
-    """Rasterize per-Gaussian features [N, D] with the *semantic* opacity, black background -> [C, H, W, D]."""
+                    backend: str = "auto", semantic_opacity: bool = True) -> Tensor:
+    """Rasterize per-Gaussian features [N, D] with the *semantic* opacity (or, semantic_opacity=False: the
+    "w/o semantic opacity" ablation, the appearance opacity), black background -> [C, H, W, D]."""
     g = gaussians
+    opa = torch.sigmoid(g["sem_opacities"] if semantic_opacity else g["opacities"])  # [N]
     out, _, _ = rasterize(
-        g["means"], g["quats"], torch.exp(g["scales"]), torch.sigmoid(g["sem_opacities"]), feats, w2c, Ks,
+        g["means"], g["quats"], torch.exp(g["scales"]), opa, feats, w2c, Ks,
         width, height, near_plane=near_plane, far_plane=far_plane,
         backgrounds=feats.new_zeros(len(w2c), feats.shape[1]), backend=backend,
     )  # fmt: skip
@@ -59,22 +63,36 @@ def field_context(device: torch.device, bf16: bool):
     return contextlib.nullcontext()
 
 
-def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField, Ks: Tensor, w2c: Tensor,
-              width: int, height: int, level: int, *, near_plane: float = 0.01, far_plane: float = 1e10,
-              backend: str = "auto", bf16: bool = False) -> Tensor:
+def ld_features_of(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures,
+                   level: int | None = None, bf16: bool = False) -> Tensor:
+    """m_i of every Gaussian: [N, d] for one level, [N, L, d] for all; from the field F(phi(mu), c), or the
+    Gaussians' own `ld_features` when `field` is a PerGaussianFeatures (feature_source = per_gaussian)."""
+    if isinstance(field, PerGaussianFeatures):
+        return field.features(gaussians["ld_features"], level)
+    with field_context(gaussians["means"].device, bf16):
+        return field(gaussians["means"], gaussians["sh0"], level).float()
+
+
+def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures, Ks: Tensor,
+              w2c: Tensor, width: int, height: int, level: int, *, near_plane: float = 0.01,
+              far_plane: float = 1e10, backend: str = "auto", bf16: bool = False,
+              semantic_opacity: bool = True) -> Tensor:
     """The rendered LD map M_hat of one level (index into the trained levels) for C views -> [C, H, W, d].
 
-    Gradients flow if the caller has them enabled (wrap in torch.no_grad() for inference)."""
-    with field_context(gaussians["means"].device, bf16):
-        m = field(gaussians["means"], gaussians["sh0"], level)  # [N, d]
-    return render_features(gaussians, m.float(), Ks, w2c, width, height, near_plane=near_plane,
-                           far_plane=far_plane, backend=backend)
+    semantic_opacity=False rasterizes with the appearance opacity (only the training of that ablation needs it:
+    its stored sem_opacities are a copy of the opacities). Gradients flow if the caller has them enabled (wrap
+    in torch.no_grad() for inference)."""
+    m = ld_features_of(gaussians, field, level, bf16)  # [N, d]
+    return render_features(gaussians, m, Ks, w2c, width, height, near_plane=near_plane,
+                           far_plane=far_plane, backend=backend, semantic_opacity=semantic_opacity)
 
 
 @torch.no_grad()
-def gaussian_ld_features(gaussians: Mapping[str, Tensor], field: GaussianFeatureField,
+def gaussian_ld_features(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures,
                          chunk: int = 1 << 18) -> Tensor:
     """m_i for every Gaussian and every level -> [N, L, d] float32 (chunked over N to bound memory)."""
+    if isinstance(field, PerGaussianFeatures):
+        return gaussians["ld_features"].detach().float().clone()
     means, sh0 = gaussians["means"], gaussians["sh0"]
     parts = [field(means[i:i + chunk], sh0[i:i + chunk]).float() for i in range(0, len(means), chunk)]
     if not parts:
@@ -83,12 +101,21 @@ def gaussian_ld_features(gaussians: Mapping[str, Tensor], field: GaussianFeature
 
 
 def load_stage1_model(gaussians: Mapping[str, np.ndarray], field_state: Mapping[str, np.ndarray],
-                      device: torch.device | str = "cpu",
-                      source: str = "stage1") -> tuple[torch.nn.ParameterDict, GaussianFeatureField]:
-    """Rebuild (Gaussians, field) from a Stage1Result's arrays (or the stored copies), in eval mode."""
+                      device: torch.device | str = "cpu", source: str = "stage1",
+                      ) -> tuple[torch.nn.ParameterDict, GaussianFeatureField | PerGaussianFeatures]:
+    """Rebuild (Gaussians, field) from a Stage1Result's arrays (or the stored copies), in eval mode.
+
+    With an `ld_features` array [N, L, d] among the Gaussians (feature_source = per_gaussian) the "field" is a
+    PerGaussianFeatures and `field_state` must be empty (one source of LD features, never two)."""
     g = gaussians_from_numpy(dict(gaussians), device=device, source=source)
     for p in g.values():
         p.requires_grad_(False)
+    if "ld_features" in g:
+        if len(field_state):
+            raise InputError(f"{source}: has both per-Gaussian 'ld_features' and field weights "
+                             f"('{sorted(field_state)[0]}'); expected one of them")
+        _, n_levels, dim = g["ld_features"].shape
+        return g, PerGaussianFeatures(n_levels, dim).to(device).eval()
     f = GaussianFeatureField.from_arrays(field_state, device=device, source=source).eval()
     return g, f
 
@@ -97,7 +124,7 @@ def load_stage1_model(gaussians: Mapping[str, np.ndarray], field_state: Mapping[
 def evaluate_views(gaussians: Mapping[str, Tensor], field: GaussianFeatureField, images: Tensor, Ks: Tensor,
                    w2c: Tensor, ld_index: Tensor, codes: Tensor, views: np.ndarray, levels: Sequence[str], *,
                    near_plane: float = 0.01, far_plane: float = 1e10, backend: str = "auto",
-                   bf16: bool = False) -> dict[str, float]:
+                   bf16: bool = False, semantic_opacity: bool = True) -> dict[str, float]:
     """Eval metrics over `views`: mean per-view PSNR and SSIM ("valid" windows, as torchmetrics), and the LD
     cosine on pixels with a mask, pooled over all eval pixels, per level (`ld_cos_<level>`) and their mean
     over the levels that have any mask (`ld_cos`)."""
@@ -119,7 +146,8 @@ def evaluate_views(gaussians: Mapping[str, Tensor], field: GaussianFeatureField,
             if not bool(valid.any()):
                 continue
             pred = render_ld(gaussians, field, Ks[sl], w2c[sl], W, H, li, near_plane=near_plane,
-                             far_plane=far_plane, backend=backend, bf16=bf16)[0]  # [H, W, d]
+                             far_plane=far_plane, backend=backend, bf16=bf16,
+                             semantic_opacity=semantic_opacity)[0]  # [H, W, d]
             cos = torch.nn.functional.cosine_similarity(pred[valid], codes[idx[valid]], dim=-1, eps=1e-8)
             cos_sum[li] += float(cos.sum())
             cos_n[li] += int(valid.sum())

@@ -12,6 +12,16 @@ Iteration `step` (0-based), following gsplat's simple_trainer:
   4. backward, Adam steps (one optimizer per Gaussian tensor, as DefaultStrategy requires), means lr decay,
      then densification until `densify_until` (duplicate/split/prune/reset act on every tensor of the
      ParameterDict, sem_opacities included, and on their Adam moments).
+Ablation switches (cfg; defaults = the full method, whose computation they leave untouched):
+  ld_supervision = "contrastive": step 3's L_LD is replaced by `mask_contrastive_loss` over
+     `contrastive_pixels` pixels of the rendered map (sampled uniformly with replacement by a generator seeded
+     from (seed, step); pixels without a mask dropped), positives = same ld_index row (same SAM mask of that
+     view and level); the PCA codes are never read (ld_cos is then not computed during training);
+  feature_source = "per_gaussian": m_i is a learnable `ld_features` [N, L, d] tensor in the ParameterDict
+     (own Adam, lr ld_features_lr; initialised N(0, 0.1^2) from the init generator) instead of the field;
+  semantic_opacity = False: step 3 rasterizes with sigmoid(opacities); sem_opacities is frozen (no optimizer,
+     no gradient) and the result stores a copy of the opacities in its place, so every later render of the
+     stored model (stage 2, queries) uses the appearance opacity too.
 Non-finite losses raise TrainingError naming the iteration and the term. On CPU that is checked every step;
 on CUDA the first bad iteration is recorded in device tensors and checked at log/checkpoint steps, so the
 loop itself never waits for the GPU (gsplat's DefaultStrategy still syncs inside its own state update).
@@ -26,9 +36,9 @@ import numpy as np
 import torch
 
 from pipeline.errors import TrainingError
-from pipeline.losses import ld_loss_terms, photometric_loss, psnr
-from pipeline.models.field import GaussianFeatureField
-from pipeline.models.gaussians import GAUSSIAN_KEYS, init_gaussians, initial_points, scene_scale_from_cameras
+from pipeline.losses import ld_loss_terms, mask_contrastive_loss, photometric_loss, psnr
+from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
+from pipeline.models.gaussians import init_gaussians, initial_points, param_keys, scene_scale_from_cameras
 from pipeline.train.stage1_config import Stage1Config, Stage1Data
 from pipeline.train.stage1_eval import render_ld, render_rgb
 from pipeline.train.stage1_strategy import make_strategy, strategy_state_from_tensors, strategy_state_to_tensors
@@ -50,7 +60,7 @@ class StepStats:
 def _lr(cfg: Stage1Config, key: str, scene_scale: float) -> float:
     base = {"means": cfg.means_lr * scene_scale, "scales": cfg.scales_lr, "quats": cfg.quats_lr,
             "opacities": cfg.opacities_lr, "sh0": cfg.sh0_lr, "shN": cfg.shN_lr,
-            "sem_opacities": cfg.sem_opacities_lr}[key]
+            "sem_opacities": cfg.sem_opacities_lr, "ld_features": cfg.ld_features_lr}[key]
     return base * math.sqrt(cfg.batch_size)  # gsplat's batch-size scaling
 
 
@@ -82,8 +92,15 @@ class Stage1Trainer:
                                      init_sem_opacity=cfg.init_sem_opacity, init_scale=cfg.init_scale,
                                      frozen_means=cfg.frozen_points, scale_fallback=0.01 * self.scene_scale,
                                      device=dev)
-        self.field = GaussianFeatureField(cfg.pe_freqs, cfg.field_width, cfg.field_layers, len(cfg.levels),
-                                          cfg.ld_dim).to(dev)
+        if cfg.feature_source == "per_gaussian":
+            ld = 0.1 * torch.randn(len(xyz), len(cfg.levels), cfg.ld_dim, generator=gen)  # [N, L, d]
+            self.params["ld_features"] = torch.nn.Parameter(ld.to(dev))
+            self.field = PerGaussianFeatures(len(cfg.levels), cfg.ld_dim).to(dev)
+        else:
+            self.field = GaussianFeatureField(cfg.pe_freqs, cfg.field_width, cfg.field_layers, len(cfg.levels),
+                                              cfg.ld_dim).to(dev)
+        if not cfg.semantic_opacity:
+            self.params["sem_opacities"].requires_grad_(False)
         self._build_optimizers()
         self.strategy = None if cfg.frozen_points else make_strategy(cfg)
         self.strategy_state: dict = {}
@@ -101,8 +118,9 @@ class Stage1Trainer:
 
     def _build_optimizers(self) -> None:
         self.optimizers = {k: self._adam([self.params[k]], _lr(self.cfg, k, self.scene_scale), k)
-                           for k in GAUSSIAN_KEYS if self.params[k].requires_grad}
-        self.field_optimizer = torch.optim.Adam(self.field.parameters(), lr=self.cfg.field_lr)
+                           for k in param_keys(self.params) if self.params[k].requires_grad}
+        fp = list(self.field.parameters())  # none for PerGaussianFeatures
+        self.field_optimizer = torch.optim.Adam(fp, lr=self.cfg.field_lr) if fp else None
         self.scheduler = None
         if "means" in self.optimizers:
             gamma = self.cfg.means_lr_final ** (1.0 / self.cfg.iterations)
@@ -136,12 +154,23 @@ class Stage1Trainer:
     def render_ld(self, cams: torch.Tensor, level: int) -> torch.Tensor:
         return render_ld(self.params, self.field, self.Ks[cams], self.w2c[cams], self.W, self.H, level,
                          near_plane=self.cfg.near_plane, far_plane=self.cfg.far_plane, backend=self.backend,
-                         bf16=self.cfg.field_bf16)  # [C, H, W, d]
+                         bf16=self.cfg.field_bf16, semantic_opacity=self.cfg.semantic_opacity)  # [C, H, W, d]
 
     def ld_target(self, cams: torch.Tensor, level: int) -> tuple[torch.Tensor, torch.Tensor]:
         idx = self.ld_index[cams, level].long()  # [C, H, W]
         valid = idx >= 0
         return self.codes[idx.clamp_min(0)], valid  # [C, H, W, d], [C, H, W]
+
+    def contrastive_term(self, sem: torch.Tensor, cams: torch.Tensor, level: int, step: int) -> torch.Tensor:
+        """The "w/o LD supervision" term on `contrastive_pixels` pixels of the rendered map sem [C, H, W, d]."""
+        ids = self.ld_index[cams, level].reshape(-1).long()  # [C*H*W] mask rows (identity only)
+        g = torch.Generator(device=self.device).manual_seed(int(np.random.default_rng(
+            [self.cfg.seed, 13, step]).integers(2 ** 62)))
+        pick = torch.randint(0, ids.numel(), (self.cfg.contrastive_pixels,), generator=g,
+                             device=self.device)  # [P]
+        feats = sem.reshape(-1, sem.shape[-1])[pick]  # [P, d]
+        sel = ids[pick]  # [P]
+        return mask_contrastive_loss(feats, sel, sel >= 0, self.cfg.contrastive_temperature)
 
     def _check(self, step: int, term: int, value: torch.Tensor) -> None:
         bad = ~torch.isfinite(value)
@@ -179,15 +208,18 @@ class Stage1Trainer:
                 self.field.set_bounds(self.params["means"])
             level = self.level_for_step(step)
             sem = self.render_ld(cams, level)
-            target, valid = self.ld_target(cams, level)
-            l_ld, ld_cos = ld_loss_terms(sem, target, valid)
+            if cfg.ld_supervision == "contrastive":
+                l_ld = self.contrastive_term(sem, cams, level, step)
+            else:
+                target, valid = self.ld_target(cams, level)
+                l_ld, ld_cos = ld_loss_terms(sem, target, valid)
             self._check(step, 1, l_ld)
             loss = loss + cfg.lambda_ld * l_ld
         loss.backward()
         for opt in self.optimizers.values():
             opt.step()
             opt.zero_grad(set_to_none=True)
-        if joint:
+        if joint and self.field_optimizer is not None:
             self.field_optimizer.step()
             self.field_optimizer.zero_grad(set_to_none=True)
         if self.scheduler is not None:
@@ -202,10 +234,10 @@ class Stage1Trainer:
     # ----- checkpoint state -------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {
-            "gaussians": {k: self.params[k].detach().clone() for k in GAUSSIAN_KEYS},
+            "gaussians": {k: self.params[k].detach().clone() for k in param_keys(self.params)},
             "field": {k: v.clone() for k, v in self.field.state_dict().items()},
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
-            "field_optimizer": self.field_optimizer.state_dict(),
+            "field_optimizer": None if self.field_optimizer is None else self.field_optimizer.state_dict(),
             "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
             "strategy_state": strategy_state_to_tensors(self.strategy_state),
             "first_bad": self.first_bad.clone(),
@@ -214,15 +246,16 @@ class Stage1Trainer:
     def load_state_dict(self, sd: dict) -> None:
         """Restore a `state_dict()`: the Gaussian count may differ from the fresh init (densification), so the
         ParameterDict and its optimizers are rebuilt around the saved tensors before their states load."""
-        frozen = self.cfg.frozen_points
+        frozen = {k for k in param_keys(self.params) if not self.params[k].requires_grad}
         self.params = torch.nn.ParameterDict({
-            k: torch.nn.Parameter(sd["gaussians"][k].to(self.device), requires_grad=not (frozen and k == "means"))
-            for k in GAUSSIAN_KEYS})
+            k: torch.nn.Parameter(sd["gaussians"][k].to(self.device), requires_grad=k not in frozen)
+            for k in param_keys(sd["gaussians"])})
         self.field.load_state_dict(sd["field"])
         self._build_optimizers()
         for k, o in self.optimizers.items():
             o.load_state_dict(sd["optimizers"][k])
-        self.field_optimizer.load_state_dict(sd["field_optimizer"])
+        if self.field_optimizer is not None:
+            self.field_optimizer.load_state_dict(sd["field_optimizer"])
         if self.scheduler is not None and sd["scheduler"] is not None:
             self.scheduler.load_state_dict(sd["scheduler"])
         self.strategy_state = strategy_state_from_tensors(sd["strategy_state"], self.device)

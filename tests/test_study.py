@@ -1,0 +1,89 @@
+"""pipeline.study: queue commands and the report from a canned `dvc exp show --json` (DVC 3.67 format)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+from PIL import Image
+
+from pipeline.study import VARIANTS, main, markdown_table, queue_commands, rows_from_exp_show, write_report
+
+
+def _data(rev: str, ts: str | None, m2: float | None, m3: float | None, stage1: dict | None = None) -> dict:
+    metrics = {} if m2 is None else {"data/metrics/demo.json": {"data": {
+        "lerf2d": {"miou": m2, "loc_acc": 0.4}, "lerf3d": {"miou": m3, "acc_25": 0.3}}}}
+    return {"rev": rev, "timestamp": ts, "params": {"params.yaml": {"data": {"profiles": {"demo": {
+        "stage1": stage1 or {}, "stage2": {"iterations": 300}}}}}}, "metrics": metrics,
+        "deps": {"stages/stage1.py": {"hash": "a621e86fdc1b0d6cf25632191250445b", "size": 283, "nfiles": None}},
+        "outs": {}, "meta": {}}
+
+
+def _exp(name: str, rev: str, ts: str, m2, m3, error=None) -> dict:
+    return {"revs": [{"rev": rev, "name": name, "data": _data(rev, ts, m2, m3), "error": error,
+                      "experiments": None}], "executor": None, "name": name}
+
+
+# what `dvc exp show --json` printed in a scratch repo (shape copied; values made up)
+SAMPLE = [
+    {"rev": "workspace", "name": None, "data": _data("workspace", None, 0.1, 0.1), "error": None,
+     "experiments": None},
+    {"rev": "87121af9dd5817bfac05a4a71500f0bf31d1e919", "name": "master",
+     "data": _data("87121af9dd5817bfac05a4a71500f0bf31d1e919", "2026-12-13T02:44:27", 0.42, 0.28), "error": None,
+     "experiments": [
+         _exp("wo-gff", "11bec2351c74ac0018be437db8780f7df269f84f", "2026-12-13T02:44:32", 0.30, 0.20),
+         _exp("wo-attention", "22bec2351c74ac0018be437db8780f7df269f84f", "2026-12-13T03:00:00", 0.35, 0.31),
+         _exp("wo-ld", "33bec2351c74ac0018be437db8780f7df269f84f", "2026-12-13T03:10:00", 0.25, 0.10),
+         _exp("wo-ld", "44bec2351c74ac0018be437db8780f7df269f84f", "2026-12-13T03:20:00", 0.26, 0.12),  # newer
+         _exp("wo-codebook", "55bec2351c74ac0018be437db8780f7df269f84f", "2026-12-13T03:30:00", None, None,
+              error={"type": "ReproductionError", "msg": "failed"}),
+     ]},
+]
+
+
+def test_queue_commands_cover_every_variant():
+    cmds = queue_commands("demo")
+    assert [c[c.index("-n") + 1] for c in cmds] == [v.name for v in VARIANTS]
+    assert all(c[:4] == ["dvc", "exp", "run", "--queue"] for c in cmds)
+    by = {c[c.index("-n") + 1]: c for c in cmds}
+    assert "-S" not in by["full"]
+    assert by["wo-gff"][-1] == "++profiles.demo.stage1.feature_source=per_gaussian"
+    assert by["wo-sem-opacity"][-1] == "++profiles.demo.stage1.semantic_opacity=false"
+    assert by["entropy-0"][-1] == "++profiles.demo.stage2.lambda_entropy=0.0"
+    assert by["wo-attention"][-1] == "++profiles.demo.stage2.decoder=mlp"
+    assert {"entropy-0", "entropy-0p01", "wo-ld", "wo-codebook"} <= set(by)
+
+
+def test_rows_from_exp_show():
+    rows = {r.name: r for r in rows_from_exp_show(SAMPLE, "demo")}
+    assert [r for r in rows] == [v.name for v in VARIANTS]
+    assert (rows["full"].miou2d, rows["full"].miou3d) == (0.42, 0.28)  # baseline commit, not the workspace
+    assert rows["full"].rev.endswith("(baseline)")
+    assert (rows["wo-gff"].miou2d, rows["wo-gff"].miou3d) == (0.30, 0.20)
+    assert rows["wo-ld"].miou3d == 0.12  # the newer run of the same name
+    assert math.isnan(rows["wo-codebook"].miou3d)  # failed
+    assert math.isnan(rows["entropy-0"].miou3d) and rows["entropy-0"].rev == "not run"
+    assert math.isnan(rows_from_exp_show(SAMPLE, "other")[0].miou3d)  # another scene's metrics file
+
+
+def test_markdown_table_says_who_beats_the_full_method():
+    md = markdown_table(rows_from_exp_show(SAMPLE, "demo"), "demo")
+    assert "| w/o Gaussian Feature Field | `wo-gff` | 30.0 | 20.0 | -8.0 |" in md
+    assert "**not** the best" in md and "`wo-attention` 31.0 > 28.0" in md
+    assert "`wo-codebook`" in md.split("No result for:")[1]
+    ok = [dict(SAMPLE[0]), {**SAMPLE[1], "experiments": SAMPLE[1]["experiments"][:1]}]
+    assert "at least as good as every ablation" in markdown_table(rows_from_exp_show(ok, "demo"), "demo")
+
+
+def test_report_writes_markdown_and_png(tmp_path):
+    md, png = write_report(SAMPLE, "demo", tmp_path / "study")
+    assert md.read_text().startswith("# Ablations on `demo`") and "ablations.png" in md.read_text()
+    img = np.asarray(Image.open(png))
+    assert img.ndim == 3 and img.shape[0] > img.shape[1] / 2  # two charts stacked
+    # and the command-line entry with a saved JSON
+    js = tmp_path / "show.json"
+    js.write_text(json.dumps(SAMPLE))
+    assert main(["report", "--scene", "demo", "--json", str(js), "--out", str(tmp_path / "cli")]) == 0
+    assert (tmp_path / "cli" / "ablations.md").read_text() == md.read_text()
+    assert main(["queue", "--only", "nope"]) == 2
