@@ -234,6 +234,7 @@ stages:
         - stages/metrics.py
         - pipeline/scoring.py
         - pipeline/metrics
+        - pipeline/models/ply.py
         - pipeline/labels.py
         - pipeline/viz.py
         - pipeline/store.py

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import gc
 import json
 import math
 import os
@@ -144,6 +145,7 @@ def peak_memory(device: torch.device) -> Iterator[dict[str, float | None]]:
     m: dict[str, float | None] = {"gb": None, "reserved_gb": None}
     if device.type == "cuda":
         sync(device)
+        gc.collect()  # what the previous block dropped is freed before the peak is reset
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
     yield m
@@ -160,7 +162,8 @@ def parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto (CUDA when present) | cpu | cuda | cuda:N")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for <bench>.json (default bench/out)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: 1 with --smoke, else torch's)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: 1 with --smoke, else torch's own)")
     return p
 
 
@@ -203,13 +206,16 @@ class Report:
     def add(self, key: str, what: str, value: float | None, unit: str, target: str = "", note: str = "",
             extra: dict[str, Any] | None = None) -> None:
         """One figure: shown as a table row and stored as results[key] (with `extra` details beside it)."""
+        if value is None and unit == "GB" and not note:
+            note = "GPU memory: not measured on CPU"
         self.rows.append(Row(what, value, unit, target, note))
         self.results[key] = {"value": value, "unit": unit, "target": target, **(extra or {})}
 
     def as_dict(self) -> dict[str, Any]:
         cmd = [Path(sys.executable).name, "-m", f"bench.{self.bench}", *self.argv]
         return {"bench": self.bench, "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-                "command": shlex.join(cmd), "cwd": str(Path.cwd()), "device": str(self.device), "torch_threads": torch.get_num_threads(),
+                "command": shlex.join(cmd), "process": shlex.join([sys.executable, *sys.argv]),
+                "cwd": str(Path.cwd()), "device": str(self.device), "torch_threads": torch.get_num_threads(),
                 "hardware": hardware(self.device), "versions": versions(), "git": git_commit(),
                 "config": self.config, "results": self.results}
 

@@ -118,8 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
         total += secs
         peak = max(peak, gb or 0.0)
         rep.add(f"{s}_wall_s", f"{s} wall time", secs, "s", TARGETS.get(s, ""))
-        rep.add(f"{s}_peak_gb", f"{s} peak GPU memory", gb, "GB", TARGETS["peak"],
-                "" if gb is not None else "CPU run: not measured")
+        rep.add(f"{s}_peak_gb", f"{s} peak GPU memory", gb, "GB", TARGETS["peak"])
     rep.add("total_wall_s", " + ".join(stages) + " wall time", total, "s", TARGETS["total"])
     rep.add("peak_gb", "peak GPU memory over the stages", peak if device.type == "cuda" else None, "GB",
             TARGETS["peak"])

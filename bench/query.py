@@ -103,14 +103,15 @@ def main(argv: list[str] | None = None) -> dict:
     timed = {
         "ld_render": ("LD render (field MLP over N + 16-ch raster)", ld),
         "lang512": ("LD render + attention -> unit 512-D map", lambda: language_features(ld(), mods[0])),
-        "relevancy2d": (f"LD render + fast relevancy ({args.queries} queries)",
+        "relevancy2d": (f"LD render + fast relevancy, Q={args.queries}",
                         lambda: relevancy_maps(ld()[None], mods[:1], pos, neg)),
     }
     with torch.no_grad(), peak_memory(dev) as mem:
         for key, (what, fn) in timed.items():
             t = time_fn(fn, dev, warmup=warm, iters=iters, repeats=reps)
             rep.add(f"{key}_ms", what, t.median, "ms", extra=t.as_dict())
-            rep.add(f"{key}_fps", what, 1e3 / t.median, "fps", ">= 200 fps" if key == "lang512" else "")
+            if key != "ld_render":
+                rep.add(f"{key}_fps", what, 1e3 / t.median, "fps", ">= 200 fps" if key == "lang512" else "")
         out = language_features(ld(), mods[0])
         rep.config["lang512_dtype"] = str(out.dtype)
         assert out.shape == (H, W, D) and torch.allclose(out[H // 2, W // 2].float().norm(), torch.ones(()).to(dev),

@@ -53,15 +53,16 @@ def synthetic_data(n_views: int, width: int, height: int, levels: int, d: int, s
 
 
 class PlainLoop:
-    """Minimal 3DGS step on a copy of the trainer's Gaussians: render, L_pho, backward, Adam on every tensor."""
+    """Minimal 3DGS step on the trainer's initial Gaussians: render, L_pho, backward, Adam on every tensor."""
 
-    def __init__(self, tr: Stage1Trainer):
-        keys = [k for k in GAUSSIAN_KEYS if k != "sem_opacities"]
-        self.p = {k: tr.params[k].detach().clone().requires_grad_(True) for k in keys}
-        fused = tr.device.type == "cuda"
-        self.opts = [torch.optim.Adam([t], lr=1e-3, eps=1e-15, fused=fused) for t in self.p.values()]
-        self.tr, self.step = tr, 0
-        if tr.device.type == "cuda":
+    def __init__(self, init: dict[str, torch.Tensor], tr: Stage1Trainer):
+        dev = tr.device
+        self.p = {k: init[k].to(dev).requires_grad_(True) for k in GAUSSIAN_KEYS if k != "sem_opacities"}
+        self.opts = [torch.optim.Adam([t], lr=1e-3, eps=1e-15, fused=dev.type == "cuda") for t in self.p.values()]
+        self.images, self.Ks, self.w2c, self.schedule = tr.images, tr.Ks, tr.w2c, tr.schedule  # shared, not copied
+        self.W, self.H, self.sh_degree, self.ssim_lambda = tr.W, tr.H, tr.cfg.sh_degree, tr.cfg.ssim_lambda
+        self.step = 0
+        if dev.type == "cuda":
             from gsplat import rasterization
 
             self.raster = lambda *a, **k: rasterization(*a, packed=False, **k)
@@ -71,14 +72,14 @@ class PlainLoop:
             self.raster = lambda *a, **k: rasterize(*a, backend="torch", **k)
 
     def __call__(self) -> None:
-        tr, p = self.tr, self.p
-        cams = tr.schedule[self.step % len(tr.schedule)]
+        p = self.p
+        cams = self.schedule[self.step % len(self.schedule)]  # [1] the trainer's view order
         self.step += 1
-        gt = tr.images[cams].float() / 255.0  # [1, H, W, 3]
+        gt = self.images[cams].float() / 255.0  # [1, H, W, 3]
         img, _, _ = self.raster(p["means"], p["quats"], torch.exp(p["scales"]), torch.sigmoid(p["opacities"]),
-                                torch.cat([p["sh0"], p["shN"]], 1), tr.w2c[cams], tr.Ks[cams], tr.W, tr.H,
-                                sh_degree=tr.cfg.sh_degree)
-        photometric_loss(img, gt, tr.cfg.ssim_lambda).backward()
+                                torch.cat([p["sh0"], p["shN"]], 1), self.w2c[cams], self.Ks[cams], self.W, self.H,
+                                sh_degree=self.sh_degree)  # [1, H, W, 3]
+        photometric_loss(img, gt, self.ssim_lambda).backward()
         for o in self.opts:
             o.step()
             o.zero_grad(set_to_none=True)
@@ -109,13 +110,18 @@ def main(argv: list[str] | None = None) -> dict:
                  {"smoke": args.smoke, "gaussians": n, "width": W, "height": H, "views": views, "sh_degree": 3,
                   "batch_size": cfg.batch_size, "field_bf16": cfg.field_bf16 and dev.type == "cuda",
                   "warmup": warmup, "iters": iters, "repeats": repeats, "densification": False})
+    init = {k: v.detach().cpu().clone() for k, v in tr.params.items()}  # the plain loop starts from the same scene
     step = iter(range(cfg.iterations))
-    run = lambda: tr.train_step(next(step))  # noqa: E731  (appearance steps first, then joint steps)
     modes = {}
-    for key, fn in (("appearance", run), ("joint", run), ("plain", PlainLoop(tr))):
+    for key in ("appearance", "joint"):  # steps [0, phase) then [phase, 2 phase)
         with peak_memory(dev) as mem:
-            t = time_fn(fn, dev, warmup=warmup, iters=iters, repeats=repeats)
+            t = time_fn(lambda: tr.train_step(next(step)), dev, warmup=warmup, iters=iters, repeats=repeats)
         modes[key] = (t, mem["gb"])
+    plain = PlainLoop(init, tr)
+    del tr  # its optimizer states, field and LD maps are not part of the baseline's memory
+    with peak_memory(dev) as mem:
+        t = time_fn(plain, dev, warmup=warmup, iters=iters, repeats=repeats)
+    modes["plain"] = (t, mem["gb"])
     names = {"plain": "plain 3DGS step (" + ("gsplat" if dev.type == "cuda" else "torch backend") + ")",
              "appearance": "stage 1, appearance-only phase", "joint": "stage 1, with the feature field"}
     plain_ms = modes["plain"][0].median
@@ -133,7 +139,8 @@ def main(argv: list[str] | None = None) -> dict:
         scene, params, prep = e2e.prepare(root, args.smoke, args.seed, None, dev)
         secs, gb = e2e.run_stage("stage1", scene, params, root, dev)
         rep.config["full"] = {"root": str(root), "params": str(params), **prep}
-        rep.add("full_wall_s", "full stage 1 (LERF-sized scene, paper settings)", secs, "s", TARGET_FULL)
+        what = "smoke scene and settings" if args.smoke else "LERF-sized scene, paper settings"
+        rep.add("full_wall_s", f"full stage 1 ({what})", secs, "s", TARGET_FULL)
         rep.add("full_peak_gb", "full stage 1: peak GPU memory", gb, "GB", TARGET_PEAK)
     return rep.finish(args.out)
 

@@ -85,7 +85,7 @@ def mask_contrastive_loss(feats: torch.Tensor, ids: torch.Tensor, valid: torch.T
 
     feats [P, d] rendered LD features of P sampled pixels, ids [P] their mask id (any integer; equal = same
     mask), valid [P] bool (pixels without a mask take no part). With z = feats / |feats| and s_ij = z_i.z_j / t:
-        L = mean over anchors i with >= 1 positive of  -1/|P(i)| sum_{p in P(i)} log( exp(s_ip) / sum_{a != i} exp(s_ia) )
+        L = mean_{i: |P(i)| >= 1}  -1/|P(i)| sum_{p in P(i)} log( exp(s_ip) / sum_{a != i} exp(s_ia) )
     where a ranges over the valid pixels other than i, P(i) = {p valid, p != i, ids_p = ids_i}. It pulls the
     features of one mask together and pushes different masks apart, and never looks at a code: only the ids.
     0 (graph kept) when no anchor has a positive. Dense [P, P]; P is a few thousand.

@@ -180,6 +180,11 @@ def import_lerf_scene(scene_dir: Path, cfg: ImportConfig) -> Views:
         Ks.append(K)
         w2cs.append(w2c)
         sizes.append((int(cam.width), int(cam.height)))
+    pts = sorted(rec.points3D.items())  # checked before any image is read, like the poses
+    xyz = np.array([p.xyz for _, p in pts], np.float32).reshape(-1, 3)
+    pts_rgb = np.array([p.color for _, p in pts], np.uint8).reshape(-1, 3)
+    if not np.isfinite(xyz).all():
+        raise InputError(f"{scene_dir / 'sparse' / '0'}: points3D has non-finite coordinates")
     W, H = target_size(*sizes[0], cfg)
     if len(set(sizes)) > 1:
         log(f"[import] cameras have {len(set(sizes))} different sizes; every image is resized to {W}x{H} "
@@ -198,11 +203,6 @@ def import_lerf_scene(scene_dir: Path, cfg: ImportConfig) -> Views:
             out[i] = rgb
             K_out[i] = scale_K(Ks[i], W / w0, H / h0)
             prog.update(1)
-    pts = sorted(rec.points3D.items())
-    xyz = np.array([p.xyz for _, p in pts], np.float32).reshape(-1, 3)
-    rgb = np.array([p.color for _, p in pts], np.uint8).reshape(-1, 3)
-    if not np.isfinite(xyz).all():
-        raise InputError(f"{scene_dir / 'sparse' / '0'}: points3D has non-finite coordinates")
     names = [im.name for im in images]
     train, ev = split(len(names), cfg)
     labels = None
@@ -211,7 +211,7 @@ def import_lerf_scene(scene_dir: Path, cfg: ImportConfig) -> Views:
         labels = np.load(lab_path, allow_pickle=False).astype(np.int32)
         if labels.shape != (len(xyz),):
             raise InputError(f"{lab_path}: has {labels.shape} labels but the model has {len(xyz)} points")
-    return Views(names, out, K_out, np.stack(w2cs).astype(np.float32), train, ev, xyz, rgb, labels, "lerf")
+    return Views(names, out, K_out, np.stack(w2cs).astype(np.float32), train, ev, xyz, pts_rgb, labels, "lerf")
 
 
 def split(V: int, cfg: ImportConfig) -> tuple[np.ndarray, np.ndarray]:

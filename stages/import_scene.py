@@ -1,4 +1,4 @@
-"""Import a posed image set (LERF-OVS layout: images/ + sparse/0 COLMAP model) into views.zarr."""
+"""Import a posed image set (LERF-OVS: images/ + sparse/0 COLMAP model; or ScanNet as OpenGaussian ships it) into views.zarr."""
 
 from __future__ import annotations
 

@@ -53,11 +53,11 @@ def test_benchmark_metrics(demo):
 def test_scannet_point_benchmark(demo):
     """The synthetic ScanNet-layout room through the frozen-point protocol (19/15/10 NYU40 lists)."""
     m = json.loads((demo / "data" / "metrics" / "demo_scannet.json").read_text())
-    # measured: mIoU 0.51, mAcc 0.52 on all three lists (the room's classes wall/floor/bed/chair/table/door are in
-    # all of them); wall and floor are easy, the small chairs and the table are the errors
+    # measured: mIoU 0.84, mAcc 0.87 on all three lists (the room's classes wall/floor/bed/chair/table/door are in
+    # all of them); before the protocol's opacity filter excluded points it was 0.51 / 0.52
     for n in (19, 15, 10):
         pm = m["points"][f"scannet{n}"]
-        assert pm["miou"] >= 0.40 and pm["macc"] >= 0.40, pm
+        assert pm["miou"] >= 0.65 and pm["macc"] >= 0.65, pm
     assert set(m["points"]["scannet10"]["per_class"]) == {"wall", "floor", "bed", "chair", "table", "door"}
     art = demo / "data" / "artifacts" / "demo_scannet" / "pictures"
     assert (art / "points_scannet19_pred.ply").is_file() and (art / "points_scannet19_gt.ply").is_file()

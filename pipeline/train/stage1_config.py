@@ -241,7 +241,8 @@ def run_key_hash(cfg: Stage1Config, data: Stage1Data) -> str:
 
 @dataclass
 class Stage1Result:
-    """What stage 1 hands back: raw Gaussian arrays (GAUSSIAN_KEYS), the field's state as arrays (rebuild with
+    """What stage 1 hands back: raw Gaussian arrays (GAUSSIAN_KEYS, plus `ld_features` [N, L, d] when
+    feature_source = per_gaussian), the field's state as arrays (empty for per_gaussian; rebuild with
     `load_stage1_model`), curves (one dict per log step: step, loss, l_pho, l_ld, psnr, ld_cos, n_gaussians;
     step = iterations completed; l_ld / ld_cos are NaN before the joint phase), eval_curves (one dict per
     eval_every), final eval metrics, and work_done = iterations run by *this* call (resume-aware)."""

@@ -172,3 +172,42 @@ def test_without_semantic_opacity_renders_with_appearance_opacity():
         full.train_step(step)
     assert "sem_opacities" in full.optimizers
     assert full.optimizers["sem_opacities"].state[full.params["sem_opacities"]]["exp_avg"].abs().sum() > 0
+
+
+
+def test_all_switches_resume_bitwise(tmp_path):
+    """Interrupted at 9 of 15 (inside densification and the joint phase) and resumed == uninterrupted, with
+    every stage-1 switch on (per-Gaussian Adam moments, frozen alpha^s, the per-step contrastive sampler)."""
+    from tests.train.test_stage1_resume import assert_same, cfg, scene
+
+    data = scene()
+    c = cfg(ld_supervision="contrastive", feature_source="per_gaussian", semantic_opacity=False,
+            contrastive_pixels=128)
+    whole = train_stage1(data, c, CPU, backend="torch")
+    train_stage1(data, c, CPU, tmp_path, backend="torch", stop_at=9)
+    resumed = train_stage1(data, c, CPU, tmp_path, backend="torch")
+    assert resumed.work_done == 6
+    assert_same(whole, resumed)
+    assert "ld_features" in resumed.gaussians
+
+# ----- CUDA / gsplat (device machine: pytest -m gpu -s tests/train/test_ablations.py) -----------------------
+@pytest.mark.gpu
+@pytest.mark.parametrize("switch", [{}, {"ld_supervision": "contrastive"}, {"feature_source": "per_gaussian"},
+                                    {"semantic_opacity": False}])
+def test_gpu_each_switch_trains(switch):
+    from tests.train import make_scene
+    from tests.train.test_stage1_synthetic import synth_cfg
+
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    data = make_scene()
+    cfg = dataclasses.replace(synth_cfg(300), **switch)
+    res = train_stage1(data, cfg, torch.device("cuda"))  # backend auto -> gsplat
+    m = res.metrics
+    print("gpu ablation", switch or "full", {k: round(v, 4) for k, v in m.items()})
+    assert m["psnr"] > 22.0 and np.isfinite(m["ld_cos"])
+    n = len(res.gaussians["means"])
+    assert n > len(data.points_xyz) and all(len(a) == n for a in res.gaussians.values())
+    assert ("ld_features" in res.gaussians) == (cfg.feature_source == "per_gaussian")
+    if cfg.ld_supervision == "ld":
+        assert m["ld_cos"] > 0.6

@@ -1,0 +1,100 @@
+"""The benchmark scripts run end to end in smoke mode on CPU and write complete, strict JSON.
+
+Not timing tests: they check that every script still runs against the library, that its JSON records what makes a
+figure reproducible (hardware, versions, commit, date, command) and that every timing is a positive finite number.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from bench import common, e2e, preprocess, query, stage1
+
+PROVENANCE = {"bench", "date", "command", "cwd", "device", "torch_threads", "hardware", "versions", "git", "config",
+              "results"}
+TIME_UNITS = {"s", "ms", "fps", "masks/s", "x"}
+
+
+@pytest.fixture(autouse=True)
+def _isolate():
+    """Smoke runs set torch's thread count and seeds: give the rest of the session its own back."""
+    threads = torch.get_num_threads()
+    with torch.random.fork_rng():
+        yield
+    torch.set_num_threads(threads)
+
+
+def _check(doc: dict, path, bench: str, keys: set[str]) -> None:
+    on_disk = json.loads(path.read_text())  # strict JSON (no NaN) by construction
+    assert on_disk == json.loads(json.dumps(common._jsonable(doc)))
+    assert PROVENANCE <= set(on_disk), PROVENANCE - set(on_disk)
+    assert on_disk["bench"] == bench and on_disk["command"].startswith(("python", "python3"))
+    assert f"bench.{bench}" in on_disk["command"] and "--smoke" in on_disk["command"]
+    hw, ver = on_disk["hardware"], on_disk["versions"]
+    assert hw["cpu"] and hw["cpu_count"] >= 1 and "gpu" in hw
+    assert ver["torch"] == torch.__version__ and "cuda" in ver and ver["gsplat"]
+    assert on_disk["git"]["commit"]
+    res = on_disk["results"]
+    assert keys <= set(res), keys - set(res)
+    for k, r in res.items():
+        if r["unit"] in TIME_UNITS:
+            assert common.finite_positive(r["value"]), (k, r)
+        if r["unit"] == "GB" and on_disk["device"] == "cpu":
+            assert r["value"] is None, (k, r)  # no invented memory figures on CPU
+
+
+def test_stage1_smoke(tmp_path):
+    doc = stage1.main(["--smoke", "--device", "cpu", "--out", str(tmp_path)])
+    _check(doc, tmp_path / "stage1.json", "stage1",
+           {"plain_ms", "appearance_ms", "joint_ms", "overhead_joint", "joint_peak_gb"})
+    r = doc["results"]
+    assert r["overhead_joint"]["value"] == pytest.approx(r["joint_ms"]["value"] / r["plain_ms"]["value"])
+    assert len(r["joint_ms"]["ms_repeats"]) == doc["config"]["repeats"]
+
+
+def test_query_smoke(tmp_path):
+    doc = query.main(["--smoke", "--device", "cpu", "--out", str(tmp_path)])
+    _check(doc, tmp_path / "query.json", "query",
+           {"stage2_wall_s", "ld_render_ms", "lang512_fps", "relevancy2d_fps", "query3d_ms", "mask3d_ms", "m_i_ms"})
+    assert doc["results"]["mask3d_ms"]["selected"] >= 1
+
+
+def test_preprocess_smoke(tmp_path):
+    doc = preprocess.main(["--smoke", "--device", "cpu", "--out", str(tmp_path)])
+    _check(doc, tmp_path / "preprocess.json", "preprocess",
+           {"sam_encoder_s", "sam_decoder_s", "sam_post_s", "sam_nms_s", "segment_s", "embed_s", "embed_masks_per_s",
+            "segment_embed_s", "nms_host_ms"})
+    r = doc["results"]
+    parts = sum(r[k]["value"] for k in ("sam_encoder_s", "sam_decoder_s", "sam_post_s", "sam_nms_s"))
+    assert r["segment_s"]["value"] == pytest.approx(parts)
+    assert doc["config"]["sam"]["crops"] == 5  # crop_n_layers 1: the image and 4 crops
+
+
+def test_e2e_smoke_caches_the_scene(tmp_path):
+    args = ["--smoke", "--device", "cpu", "--out", str(tmp_path), "--root", str(tmp_path / "e2e")]
+    doc = e2e.main(args)
+    _check(doc, tmp_path / "e2e.json", "e2e", {"stage1_wall_s", "stage2_wall_s", "total_wall_s", "peak_gb"})
+    assert doc["config"]["times"]["synth_s"] > 0  # generated ...
+    r = doc["results"]
+    assert r["total_wall_s"]["value"] == pytest.approx(r["stage1_wall_s"]["value"] + r["stage2_wall_s"]["value"])
+    assert (tmp_path / "e2e" / "data" / "artifacts" / "smoke" / "stage2.zarr").is_dir()
+    again = e2e.main(args + ["--stages", "stage2"])
+    assert again["config"]["times"]["synth_s"] is None  # ... then reused
+    assert set(again["results"]) == {"stage2_wall_s", "stage2_peak_gb", "total_wall_s", "peak_gb"}
+
+
+def test_timing_and_json_helpers():
+    calls = []
+    t = common.time_fn(lambda: calls.append(1), torch.device("cpu"), warmup=2, iters=3, repeats=4)
+    assert len(calls) == 2 + 3 * 4 and len(t.ms) == 4 and t.best <= t.median
+    assert common._jsonable({"a": (float("nan"), 1.5), "b": float("inf")}) == {"a": [None, 1.5], "b": None}
+    rep = common.Report("x", torch.device("cpu"), [], {})
+    rep.add("k", "a figure", 2.0, "ms", "<= 3 ms")
+    rep.add("m", "memory", None, "GB")
+    table = rep.table()
+    assert "| a figure | 2 | ms | <= 3 ms |" in table and "not measured on CPU" in table
+    assert not math.isnan(rep.results["k"]["value"])
