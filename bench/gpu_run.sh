@@ -18,13 +18,14 @@
 #   --step-timeout S  stop any one step after S seconds (default: no limit)
 #   --smoke           tiny sizes; without CUDA the gsplat step is skipped (a dry run on a CPU machine)
 #
-# Environment: PYTHON (default python3), GPU_RUN_WORK (default /tmp/opengaff-gpu-run), TORCH_CUDA_ARCH_LIST
-# (default: the GPU's capability), MAX_JOBS (default: nproc), TORCH_EXTENSIONS_DIR (default $WORK/torch_extensions).
+# Environment: WHEELS and GSPLAT_CUDA_SO (defaults of the two options), PYTHON (default python3), GPU_RUN_WORK
+# (default /tmp/opengaff-gpu-run), TORCH_CUDA_ARCH_LIST (default: the GPU's capability), MAX_JOBS (default: nproc),
+# TORCH_EXTENSIONS_DIR (default $WORK/torch_extensions).
 # Writes only under OUT_DIR, $GPU_RUN_WORK and bench/out/; changes no GPU setting; needs no network.
 # OUT_DIR gets at most 7 files: gpu_run.log, pytest_gpu.log, <bench>.json x 4, gsplat_cuda.so.gz (after a compile).
 set -uo pipefail
 
-usage() { sed -n '2,25p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
+usage() { awk 'NR > 1 && !/^#/ {exit} NR > 1 {sub(/^# ?/, ""); print}' "$0"; exit 2; }
 [[ $# -ge 1 && $1 != -* ]] || usage
 OUT=$1; shift
 WHEELS=${WHEELS:-}; GSPLAT_SO=${GSPLAT_CUDA_SO:-}; ONLY="tests,stage1,query,preprocess,e2e"; SMOKE=""; STEP_TIMEOUT=0
@@ -40,12 +41,16 @@ while [[ $# -gt 0 ]]; do
   esac
 done
 
+abspath() { [[ -z $1 || $1 == /* ]] && echo "$1" || echo "$PWD/$1"; }
+WHEELS=$(abspath "$WHEELS"); GSPLAT_SO=$(abspath "$GSPLAT_SO")
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 PY=${PYTHON:-python3}
 WORK=${GPU_RUN_WORK:-/tmp/opengaff-gpu-run}
 mkdir -p "$OUT" "$WORK" || exit 1
 OUT=$(cd "$OUT" && pwd)
 exec > >(tee -a "$OUT/gpu_run.log") 2>&1
+TEE_PID=$!
+trap 'exec 1>&- 2>&-; wait $TEE_PID' EXIT  # the log is complete when the script returns
 cd "$REPO" || exit 1
 export PYTHONPATH="$REPO${PYTHONPATH:+:$PYTHONPATH}" HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 PYTHONUNBUFFERED=1 \
        OPENGAFF_PLAIN_PROGRESS=1 MPLCONFIGDIR="$WORK/mpl" DVC_NO_ANALYTICS=1
@@ -70,8 +75,9 @@ uname -a
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 
 # ---- 1. what the machine lacks, from the wheel folder
-CHECK="import torch, torchvision, numpy, pipeline.cli, pipeline.train.stage1, pipeline.train.stage2, pipeline.query, \
-pipeline.encoders.sam, pipeline.encoders.clip, gsplat, pytest"
+CHECK="import torch, torchvision, numpy, zarr, pycolmap, sklearn, cv2, open_clip, segment_anything, gsplat, pytest, \
+pipeline.cli, pipeline.synth, pipeline.train.stage1, pipeline.train.stage2, pipeline.query, pipeline.encoders.sam, \
+pipeline.encoders.clip"
 if ! "$PY" -c "$CHECK" 2>/dev/null; then
   if [[ -n $WHEELS ]]; then
     mapfile -t NEED < <("$PY" - "$WHEELS" <<'EOF'
@@ -161,8 +167,8 @@ fi
 
 # ---- 3. GPU tests, 4. benchmarks
 if wants tests; then
-  step tests bash -c "set -o pipefail; '$PY' -m pytest -m gpu -q -p no:cacheprovider tests 2>&1 \
-                      | tee '$OUT/pytest_gpu.log'"
+  PYTEST="'$PY' -m pytest -m gpu -q -p no:cacheprovider tests"
+  step tests bash -c "set -o pipefail; $PYTEST 2>&1 | tee '$OUT/pytest_gpu.log'"
 fi
 for b in stage1 query preprocess e2e; do
   if wants "$b"; then step "$b" "$PY" -m "bench.$b" --out "$OUT" $SMOKE; fi

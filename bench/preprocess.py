@@ -14,7 +14,7 @@ M (--masks, default 300 per level) masks are random ellipses with holes and spec
 The NMS-alone figure runs `langsplat_mask_nms` on 300 full-resolution masks from host memory (as the segmenter
 calls it) and from GPU memory.
 
-    python -m bench.preprocess [--masks 300] [--parts sam,embed,nms]
+    python -m bench.preprocess [--masks 300] [--parts sam,post,embed,nms]
     python -m bench.preprocess --smoke
 """
 
@@ -90,10 +90,10 @@ def tiny_clip_name() -> str:
     return name
 
 
-def bench_sam(rep: Report, dev: torch.device, image: np.ndarray, masks: np.ndarray, smoke: bool) -> float:
-    """Encoder, decoder and post-processing of one image -> their sum in seconds."""
+def bench_sam(rep: Report, dev: torch.device, image: np.ndarray, smoke: bool) -> float:
+    """SAM's model parts on one image: encoder per crop, decoder + filters per prompt batch -> seconds."""
     from segment_anything import build_sam_vit_h
-    from segment_anything.utils.amg import batch_iterator, generate_crop_boxes, mask_to_rle_pytorch
+    from segment_anything.utils.amg import batch_iterator, generate_crop_boxes
 
     from pipeline.encoders.sam import SamSegmenter, SamSettings
 
@@ -119,26 +119,36 @@ def bench_sam(rep: Report, dev: torch.device, image: np.ndarray, masks: np.ndarr
                 n_batches += 1
         dec += t["s"]
     seg.predictor.reset_image()
+    rep.config["sam"] = {"model": "tiny" if smoke else "vit_h (random weights, fp32)", "crops": len(boxes),
+                         "prompt_batches": n_batches, "prompts": n_batches * st.points_per_batch}
+    rep.add("sam_encoder_s", f"SAM encoder, {len(boxes)} crops", enc, "s")
+    rep.add("sam_decoder_s", f"SAM decoder + filters, {n_batches} batches of {st.points_per_batch} prompts", dec, "s")
+    return enc + dec
+
+
+def bench_post(rep: Report, dev: torch.device, masks: np.ndarray) -> float:
+    """What follows the model, on synthetic masks: SAM's small-region clean-up + box NMS for the s/m/l streams
+    (`default` reuses their clean-ups through the segmenter's cache), LangSplat's mask NMS per level -> seconds."""
+    from segment_anything.utils.amg import mask_to_rle_pytorch
+
+    from pipeline.encoders.sam import SamSegmenter, SamSettings
+
+    st = SamSettings()
+    seg = SamSegmenter(st, sam=tiny_sam(), device=dev)  # _postprocess never calls the model
     m = len(masks)
     rles = mask_to_rle_pytorch(torch.as_tensor(masks, device=dev))
     with wall(dev) as t:
-        for _ in range(3):  # s, m, l streams (default shares their clean-ups through the cache)
+        for _ in range(3):
             seg._postprocess(list(range(m)), rles, {})
     post = t["s"]
     with wall(dev) as t:
         for _ in range(N_LEVELS):
             langsplat_mask_nms(masks, np.linspace(1.0, 0.71, m), st.nms_iou, st.nms_score, st.nms_inner, device=dev)
     nms = t["s"]
-    prompts = n_batches * st.points_per_batch
-    rep.config["sam"] = {"model": "tiny" if smoke else "vit_h (random weights)", "crops": len(boxes),
-                         "prompt_batches": n_batches, "prompts": prompts, "post_masks": 3 * m, "nms_masks": m}
-    rep.add("sam_encoder_s", f"SAM encoder, {len(boxes)} crops", enc, "s")
-    rep.add("sam_decoder_s", f"SAM decoder + filters, {n_batches} batches of {st.points_per_batch} prompts", dec, "s")
+    rep.config["post"] = {"post_masks": 3 * m, "nms_masks_per_level": m}
     rep.add("sam_post_s", f"small-region clean-up + box NMS of {3 * m} masks", post, "s")
     rep.add("sam_nms_s", f"LangSplat mask NMS, {N_LEVELS} levels x {m} masks", nms, "s")
-    total = enc + dec + post + nms
-    rep.add("segment_s", "segment, per image (sum of the parts)", total, "s")
-    return total
+    return post + nms
 
 
 def bench_embed(rep: Report, dev: torch.device, image: np.ndarray, masks: np.ndarray, smoke: bool) -> float:
@@ -183,7 +193,8 @@ def main(argv: list[str] | None = None) -> dict:
     p = parser(__doc__.split("\n\n")[0])
     p.add_argument("--masks", type=int, default=None, help="masks per level (default 300; smoke 6)")
     p.add_argument("--size", default=None, help="WxH of the image (default 1440x1080; smoke 96x72)")
-    p.add_argument("--parts", default="sam,embed,nms", help="which parts to run")
+    p.add_argument("--parts", default="sam,post,embed,nms", help="which parts to run (sam: the model's; post: the "
+                   "clean-up and NMS after it; embed; nms: the NMS-alone figure)")
     args = p.parse_args(argv)
     dev = setup(args)
     smoke = args.smoke
@@ -194,11 +205,14 @@ def main(argv: list[str] | None = None) -> dict:
                  {"smoke": smoke, "width": w, "height": h, "masks_per_level": m, "levels": N_LEVELS,
                   "parts": sorted(parts)})
     image = np.random.default_rng(args.seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
-    masks = synthetic_masks(m, h, w, args.seed) if parts & {"sam", "embed"} else None
-    seg = bench_sam(rep, dev, image, masks, smoke) if "sam" in parts else None
+    masks = synthetic_masks(m, h, w, args.seed) if parts & {"post", "embed"} else None
+    sam = bench_sam(rep, dev, image, smoke) if "sam" in parts else None
+    post = bench_post(rep, dev, masks) if "post" in parts else None
     emb = bench_embed(rep, dev, image, masks, smoke) if "embed" in parts else None
-    if seg is not None and emb is not None:
-        rep.add("segment_embed_s", "segment + embed, per image", seg + emb, "s", TARGET_IMAGE)
+    if sam is not None and post is not None:
+        rep.add("segment_s", "segment, per image (sum of the parts)", sam + post, "s")
+        if emb is not None:
+            rep.add("segment_embed_s", "segment + embed, per image", sam + post + emb, "s", TARGET_IMAGE)
     if "nms" in parts:
         bench_nms(rep, dev, h, w, m if smoke else 300, args.seed, smoke)
     return rep.finish(args.out)

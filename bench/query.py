@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--queries", type=int, default=1, help="text queries answered at once")
     p.add_argument("--size", default=None, help="WxH of the rendered view (default 988x731; smoke 48x36)")
     p.add_argument("--stage2-iterations", type=int, default=None, help="per level (default 10,000; smoke 20)")
+    p.add_argument("--iters", type=int, default=None, help="timed calls per repeat (default 50; smoke 2)")
     args = p.parse_args(argv)
     dev = setup(args)
     smoke = args.smoke
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
                       log_every=10 if smoke else 100, ckpt_every=10 if smoke else 1000)
     if smoke:
         s2 = replace(s2, n_pixels=256, usage_pixels=1024)
-    warm, iters, reps = (1, 2, 2) if smoke else (10, 50, 3)
+    warm, iters, reps = (1, args.iters or 2, 2) if smoke else (min(10, args.iters or 10), args.iters or 50, 3)
     rep = Report("query", dev, list(argv if argv is not None else sys.argv[1:]),
                  {"smoke": smoke, "gaussians": n, "width": W, "height": H, "queries": args.queries, "d": D_LD,
                   "n_codes": N_CODES, "d_h": s2.d_h, "stage2": {"iterations_per_level": s2.iterations,
@@ -112,13 +113,15 @@ def main(argv: list[str] | None = None) -> dict:
             rep.add(f"{key}_ms", what, t.median, "ms", extra=t.as_dict())
             if key != "ld_render":
                 rep.add(f"{key}_fps", what, 1e3 / t.median, "fps", ">= 200 fps" if key == "lang512" else "")
-        out = language_features(ld(), mods[0])
+        out = language_features(ld(), mods[0])  # [H, W, 512]
+        norms = out.reshape(-1, D)[:: max(1, H * W // 64)].float().norm(dim=-1)  # a sample of pixels
+        assert out.shape == (H, W, D) and torch.allclose(norms, torch.ones_like(norms), atol=1e-2)
         rep.config["lang512_dtype"] = str(out.dtype)
-        assert out.shape == (H, W, D) and torch.allclose(out[H // 2, W // 2].float().norm(), torch.ones(()).to(dev),
-                                                         atol=1e-2)
-        rep.add("render_peak_gb", "2D rendering peak GPU memory", mem["gb"], "GB")
+        del out
+    rep.add("render_peak_gb", "2D rendering peak GPU memory", mem["gb"], "GB")
 
-        # ---- 3D
+    # ---- 3D
+    with torch.no_grad(), peak_memory(dev) as mem:
         def codes() -> torch.Tensor:
             return gaussian_ld_features(g, field).permute(1, 0, 2).contiguous()  # [L, N, d]
 
@@ -144,6 +147,7 @@ def main(argv: list[str] | None = None) -> dict:
                                                   Kv[0], W, H), dev, warmup=warm, iters=iters, repeats=reps)
         rep.add("mask3d_ms", "3D query: render the selection's mask", t.median, "ms", note=note,
                 extra={**t.as_dict(), "selected": int(picked.sum())})
+    rep.add("query3d_peak_gb", "3D query peak GPU memory", mem["gb"], "GB")
     return rep.finish(args.out)
 
 
