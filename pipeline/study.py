@@ -211,7 +211,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("# then: dvc queue start -j 1 && python -m pipeline.study report", file=sys.stderr)
         return 0
     text = a.json.read_text() if a.json else subprocess.run(
-        ["dvc", "exp", "show", "--json"], check=True, capture_output=True, text=True).stdout
+        ["dvc", "exp", "show", "--json", "--all-commits"], check=True, capture_output=True, text=True).stdout
     md, png = write_report(json.loads(text), a.scene, a.out)
     print(md.read_text())
     print(f"wrote {md} and {png}")
