@@ -36,8 +36,10 @@ def _stale(cwd: Path) -> set[str]:
 def workspace(tmp_path_factory) -> Path:
     """A copy of the project with an up-to-date demo graph (CI ran `dvc repro` before the tests)."""
     dst = tmp_path_factory.mktemp("ws") / "repo"
-    skip = {".venv", ".dvc-site-cache", "checkpoints", "cache", "tmp", "__pycache__", ".pytest_cache"}
-    shutil.copytree(ROOT, dst, ignore=lambda d, names: [n for n in names if n in skip], symlinks=True)
+    skip = {ROOT / ".venv", ROOT / ".dvc-site-cache", ROOT / ".dvc" / "tmp", ROOT / "data" / "checkpoints",
+            ROOT / "bench" / "out"}  # the DVC cache comes along: without it every output would look changed
+    shutil.copytree(ROOT, dst, symlinks=True, ignore=lambda d, names: [
+        n for n in names if Path(d) / n in skip or n in ("__pycache__", ".pytest_cache")])
     if _stale(dst):
         r = _dvc(dst, "repro")
         assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -76,13 +78,13 @@ def test_param_change_reruns_only_descendants(workspace):
         _edit(workspace, ["profiles", "demo", "pca", "dim"], 8)
         assert _stale(workspace) == {"pca@demo"}
         (workspace / "params.yaml").write_text(orig)
-        _edit(workspace, ["stage1", "lambda_ld"], 0.02)  # a paper default the demo profile inherits
-        assert _stale(workspace) == {"stage1@demo"}
+        _edit(workspace, ["stage1", "lambda_ld"], 0.02)  # a paper default both demo profiles inherit
+        assert _stale(workspace) == {"stage1@demo", "stage1@demo_scannet"}
         (workspace / "params.yaml").write_text(orig)
         _edit(workspace, ["profiles", "paper", "stage1", "iterations"], 100)  # another profile: demo unaffected
         assert _stale(workspace) == set()
         (workspace / "params.yaml").write_text(orig)
         _edit(workspace, ["metrics", "protocol"], "langsplatv2")
-        assert _stale(workspace) == {"metrics@demo"}
+        assert _stale(workspace) == {"metrics@demo", "metrics@demo_scannet"}
     finally:
         (workspace / "params.yaml").write_text(orig)
