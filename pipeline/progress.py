@@ -79,7 +79,9 @@ class Progress:
     def __enter__(self) -> "Progress":
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is not None and self._bar is None:  # failing: the error line is the only thing to say
+            return
         self.close()
 
 

@@ -96,7 +96,8 @@ def write_gaussian_ply(path: str | Path, means: np.ndarray, quats: np.ndarray, s
     dc = f32(sh0).reshape(n, 3)
     for i in range(3):
         props[f"f_dc_{i}"] = dc[:, i]
-    rest = f32(shN).reshape(n, -1, 3).transpose(0, 2, 1).reshape(n, -1)  # [N, 3(K-1)] channel-major
+    k1 = int(np.asarray(shN).shape[1]) if np.asarray(shN).ndim == 3 else 0  # K-1 (explicit: N may be 0)
+    rest = f32(shN).reshape(n, k1, 3).transpose(0, 2, 1).reshape(n, 3 * k1)  # [N, 3(K-1)] channel-major
     for i in range(rest.shape[1]):
         props[f"f_rest_{i}"] = rest[:, i]
     props["opacity"] = f32(opacities).reshape(n)
