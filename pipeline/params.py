@@ -122,6 +122,9 @@ def from_dict(cls: type[T], data: Any, where: str) -> T:
             validate()
         except ParamError as e:
             msg = str(e)
+            ns = where.rsplit(": ", 1)[-1]
+            if msg.startswith(ns + "."):  # the config already named its namespace
+                msg = msg[len(ns) + 1:]
             raise ParamError(msg if msg.startswith(where) else f"{where}.{msg}") from None
     return obj
 

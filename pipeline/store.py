@@ -188,11 +188,31 @@ class StoreWriter:
             self.abort()
 
 
+def _alive(p: Path) -> bool:
+    """Whether the writer that made `p` (named ...-PID) is another live process."""
+    try:
+        pid = int(p.name.rsplit("-", 1)[1])
+    except (IndexError, ValueError):
+        return False
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _clean_stale(path: Path) -> None:
-    """Remove temporaries left by killed writers (their pid is gone)."""
+    """Remove temporaries left by killed writers (their pid is gone); a live writer's are left alone."""
     for p in path.parent.glob(f".{path.name}.tmp-*"):
-        shutil.rmtree(p, ignore_errors=True)
+        if not _alive(p):
+            shutil.rmtree(p, ignore_errors=True)
     for p in path.parent.glob(f".{path.name}.old-*"):
+        if _alive(p):
+            continue
         if path.exists():
             shutil.rmtree(p, ignore_errors=True)
         else:  # killed between the two renames: the old store is complete, put it back

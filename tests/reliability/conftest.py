@@ -1,7 +1,8 @@
 """A tiny project root (8 views at 64x48, oracle backends, a few dozen iterations) and helpers to run the real CLI.
 
-Everything here runs `opengaff` as a subprocess, so exit codes and stderr are exactly what a user sees. The reference
-root (one uninterrupted run of the whole graph) is built once per session and only ever copied, never changed.
+Everything here runs `opengaff` as a subprocess, so exit codes and stderr are exactly what a user sees. The session
+fixture `graphs` runs the whole graph uninterrupted four times side by side (the reference, the second scene, and
+both under two concurrent `dvc repro`); tests only ever clone those roots, never change them.
 Subprocesses run single-threaded (OMP_NUM_THREADS=1): on a shared 2-core machine OpenMP's spinning threads make a
 stage several times slower, and single-threaded CPU runs are also what the determinism claim is about.
 """
@@ -16,17 +17,21 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import pytest
 import yaml
 
+REPO = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 EXE = BIN / "opengaff"
 STAGES = ("import", "segment", "embed", "pca", "codebook", "stage1", "stage2", "query", "metrics")
 STORES = ("views", "masks", "features", "pca", "codebook", "stage1", "stage2", "query")
 SCENE = "tiny"
+OTHER = "other"  # a second scene (another seed, the smaller "mini" profile) for the several-scenes test
 NAMESPACES = ("base", "import", "segment", "embed", "pca", "codebook", "stage1", "stage2", "query", "metrics")
 
 
@@ -41,11 +46,11 @@ def tiny_doc() -> dict:
     mini = copy.deepcopy(empty)
     mini["stage1"] = {"iterations": 10, "feature_start": 5, "densify_until": 5, "ckpt_every": 5}
     mini["stage2"] = {"iterations": 10}
-    tiny8 = copy.deepcopy(empty)
-    tiny8["pca"] = {"dim": 8}
+    holdout2 = copy.deepcopy(empty)  # another train/eval split: a views.zarr with other bytes
+    holdout2["import"] = {"holdout_every": 2}
     return {
-        "scenes": {SCENE: "tiny"},
-        "synth": {SCENE: synth_entry(0)},
+        "scenes": {SCENE: "tiny", OTHER: "mini"},
+        "synth": {SCENE: synth_entry(0), OTHER: synth_entry(1)},
         "base": {"seed": 0, "device": "cpu"},
         "import": {"downscale": 1, "max_side": 0, "holdout_every": 4, "kind": "auto", "min_views": 2},
         "segment": {"backend": "oracle", "levels": ["default", "s", "m", "l"]},
@@ -59,7 +64,7 @@ def tiny_doc() -> dict:
                    "log_every": 10, "ckpt_every": 10},
         "query": {},
         "metrics": {"protocol": "langsplat", "pictures": True},
-        "profiles": {"tiny": empty, "mini": mini, "tiny8": tiny8},
+        "profiles": {"tiny": empty, "mini": mini, "holdout2": holdout2},
     }
 
 
@@ -214,9 +219,10 @@ SPEC is KIND:N (N-th occurrence, 1-based):
   store_write:N    after the N-th field is written into the temporary store (a torn temporary store)
   commit:N         at the start of the N-th StoreWriter.commit (all fields written, nothing renamed)
   store_replace:N  after the N-th os.replace inside pipeline.store (1: old store moved aside, 2: new in place)
+  stall_write:N    not a kill: after the N-th field write, create ./.stalled and wait for ./.go (120 s at most)
 SIGKILL runs no handler, no `finally`, no atexit: the same as `kill -9` or the OOM killer.
 """
-import os, signal, sys, types
+import os, signal, sys, time, types
 
 kind, _, n = sys.argv[1].partition(":")
 n = int(n or 1)
@@ -271,6 +277,20 @@ elif kind == "store_replace":
 
     proxy.replace = replace
     store.os = proxy
+elif kind == "stall_write":
+    from pipeline import store
+    orig_write = store.StoreWriter.write
+
+    def write(self, name, data):
+        orig_write(self, name, data)
+        count[0] += 1
+        if count[0] == n:
+            open(".stalled", "w").close()
+            t0 = time.monotonic()
+            while not os.path.exists(".go") and time.monotonic() - t0 < 120:
+                time.sleep(0.02)
+
+    store.StoreWriter.write = write
 elif kind != "none":
     raise SystemExit(f"faulty.py: unknown fault {kind!r}")
 
@@ -290,24 +310,93 @@ def faulty(tmp_path_factory) -> Path:
 # ------------------------------------------------------------------------------------------------ the reference
 
 class Reference:
-    """One uninterrupted sequential run of the whole tiny graph (read-only: clone it to change anything)."""
+    """One uninterrupted sequential run of a scene's whole graph (read-only: clone it to change anything)."""
 
-    def __init__(self, root: Path, logs: dict[str, str], seconds: float):
-        self.root, self.logs, self.seconds = root, logs, seconds
-        self.snap = snapshot(root)
+    def __init__(self, root: Path, scene: str, logs: dict[str, str], seconds: float):
+        self.root, self.scene, self.logs, self.seconds = root, scene, logs, seconds
+        self.snap = snapshot(root, scene)
 
     def clone(self, dst: Path, with_checkpoints: bool = False) -> Path:
         return clone_root(self.root, dst, with_checkpoints)
 
 
-@pytest.fixture(scope="session")
-def reference(tmp_path_factory) -> Reference:
-    root = tmp_path_factory.mktemp("reference")
+def dvc_yaml() -> dict:
+    """The repo's dvc.yaml for a temporary workspace: its `opengaff` stages with their params, outs, metrics and
+    plots, and only their data dependencies (the code folders it also declares are not in the workspace)."""
+    src = yaml.safe_load((REPO / "dvc.yaml").read_text())
+    stages = {}
+    for name, st in src["stages"].items():
+        body = dict(st.get("do", st))
+        if not str(body.get("cmd", "")).startswith("opengaff "):
+            continue
+        deps = [d for d in body.get("deps", []) if isinstance(d, str) and d.startswith("data/")]
+        body.pop("deps", None)
+        if deps:
+            body["deps"] = deps
+        stages[name] = {**{k: v for k, v in st.items() if k != "do"}, "do": body} if "do" in st else body
+    assert {"synth", "import", "stage1", "metrics"} <= set(stages)
+    return {"stages": stages}
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """A DVC workspace where `dvc repro metrics@SCENE` and `dvc repro metrics@OTHER` ran at the same time."""
+
+    root: Path
+    returncodes: dict[str, int]
+    outputs: dict[str, str]
+
+
+def _start_workspace(root: Path) -> dict[str, subprocess.Popen]:
+    write_params(root, tiny_doc())
+    (root / "dvc.yaml").write_text(yaml.safe_dump(dvc_yaml(), sort_keys=False))
+    r = subprocess.run([str(BIN / "dvc"), "init", "--no-scm", "-q"], cwd=root, env=env(), capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return {sc: subprocess.Popen([str(BIN / "dvc"), "repro", f"metrics@{sc}"], cwd=root, env=env(),
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            for sc in (SCENE, OTHER)}
+
+
+@dataclass(frozen=True)
+class Graphs:
+    reference: Reference  # SCENE alone (CLI): what every fault / bad-input test clones and compares with
+    other: Reference  # OTHER alone (CLI): the sequential baseline of the several-scenes test
+    workspace: Workspace  # SCENE and OTHER at the same time (dvc): the second run of SCENE, and the parallel one
+
+
+def _build(root: Path, scene: str) -> Reference:
     write_params(root, tiny_doc())
     t0 = time.monotonic()
-    logs = run_graph(root)
-    ref = Reference(root, logs, time.monotonic() - t0)
-    assert set(ref.snap) >= {"scene", *(f"store:{s}" for s in STORES), "stage1.ply", "metrics:tiny.json"}
-    assert not (root / "data" / "checkpoints" / SCENE).exists() or not any(
-        (root / "data" / "checkpoints" / SCENE).rglob("*.*")), "checkpoints left after a completed run"
+    logs = run_graph(root, scene)
+    ref = Reference(root, scene, logs, time.monotonic() - t0)
+    ck = root / "data" / "checkpoints" / scene
+    assert not ck.exists() or not [p for p in ck.rglob("*") if p.is_file()], "checkpoints left after a run"
     return ref
+
+
+@pytest.fixture(scope="session")
+def graphs(tmp_path_factory) -> Graphs:
+    """Four uninterrupted runs of a scene graph side by side, each single-threaded in its own process: SCENE and
+    OTHER one stage after the other with the CLI in two roots, and both again under two concurrent `dvc repro`
+    in a third (two cores finish the four in about the time of two in a row)."""
+    ws = tmp_path_factory.mktemp("workspace")
+    procs = _start_workspace(ws)
+    try:
+        with ThreadPoolExecutor(max_workers=2) as ex:
+            futs = {k: ex.submit(_build, tmp_path_factory.mktemp(k), sc)
+                    for k, sc in (("reference", SCENE), ("other", OTHER))}
+            built = {k: f.result() for k, f in futs.items()}
+        outs = {sc: p.communicate(timeout=900)[0] for sc, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    g = Graphs(**built, workspace=Workspace(ws, {sc: p.returncode for sc, p in procs.items()}, outs))
+    assert set(g.reference.snap) >= {"scene", *(f"store:{s}" for s in STORES), "stage1.ply", "metrics:tiny.json"}
+    return g
+
+
+@pytest.fixture(scope="session")
+def reference(graphs) -> Reference:
+    return graphs.reference

@@ -11,14 +11,18 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
+import signal
+import subprocess
 
 import pytest
+import torch
 
 from pipeline.errors import StoreError
-from pipeline.schemas import MASKS, PCA
+from pipeline.schemas import MASKS, VIEWS
 from pipeline.store import open_store
-from tests.reliability.conftest import (SCENE, assert_same, cli, hash_tree, leftovers, ok, output_of, sigkill,
-                                        snapshot, start, wait_for)
+from tests.reliability.conftest import (BIN, SCENE, assert_same, cli, env, hash_tree, leftovers, ok, output_of,
+                                        sigkill, snapshot, start, wait_for)
 
 KILLED = -9
 
@@ -34,18 +38,18 @@ def _ckpt(root, stage):
 # ------------------------------------------------------------------------------------------ store commit windows
 
 @pytest.fixture(scope="module")
-def pca8(reference, tmp_path_factory) -> dict[str, str]:
-    """pca.zarr of an uninterrupted `pca --profile tiny8` (d = 8: different bytes from the reference's d = 16)."""
-    root = reference.clone(tmp_path_factory.mktemp("pca8"))
-    ok(cli(root, "pca", SCENE, "--profile", "tiny8"))
-    h = hash_tree(_art(root) / "pca.zarr")
-    assert h != reference.snap["store:pca"]
+def views2(reference, tmp_path_factory) -> dict[str, str]:
+    """views.zarr of an uninterrupted `import --profile holdout2` (another split: other bytes than the reference's)."""
+    root = reference.clone(tmp_path_factory.mktemp("views2"))
+    ok(cli(root, "import", SCENE, "--profile", "holdout2"))
+    h = hash_tree(_art(root) / "views.zarr")
+    assert h != reference.snap["store:views"]
     return h
 
 
-# fault -> what the path holds right after the kill
+# fault -> what the store's path holds right after the kill
 WINDOWS = [
-    ("store_write:2", "previous"),  # two fields written into the temporary store: torn temporary
+    ("store_write:2", "previous"),  # two fields written into the temporary store: a torn temporary
     ("commit:1", "previous"),  # every field written, not yet validated or renamed
     ("store_replace:1", "absent"),  # previous store moved aside, the new one not yet in place
     ("store_replace:2", "new"),  # new store in place, the previous one not yet deleted
@@ -54,11 +58,12 @@ WINDOWS = [
 
 @pytest.mark.slow
 @pytest.mark.parametrize("fault,expect", WINDOWS, ids=[w[0] for w in WINDOWS])
-def test_kill_inside_store_commit(reference, pca8, faulty, tmp_path, fault, expect):
+def test_kill_inside_store_commit(reference, views2, faulty, tmp_path, fault, expect):
+    """`import --profile holdout2` over the reference's views.zarr, SIGKILLed inside each window of the commit."""
     root = reference.clone(tmp_path / "root")
-    path = _art(root) / "pca.zarr"
+    path = _art(root) / "views.zarr"
     prev = hash_tree(path)
-    p = start(root, "pca", SCENE, "--profile", "tiny8", wrapper=faulty, fault=fault)
+    p = start(root, "import", SCENE, "--profile", "holdout2", wrapper=faulty, fault=fault)
     p.wait(timeout=300)
     out = output_of(p)
     assert p.returncode == KILLED, out[-2000:]
@@ -67,20 +72,20 @@ def test_kill_inside_store_commit(reference, pca8, faulty, tmp_path, fault, expe
     if expect == "absent":
         assert not path.exists()
         with pytest.raises(StoreError, match="store not found"):
-            open_store(path, PCA)
-        r = cli(root, "stage1", SCENE)  # a reader sees no store (one line), not the temporary or the old one
-        assert r.returncode == 1 and "pca.zarr: store not found" in r.stderr and "Traceback" not in r.stderr
+            open_store(path, VIEWS)
+        r = cli(root, "segment", SCENE)  # a reader sees no store (one line), neither the temporary nor the old one
+        assert r.returncode == 1 and "views.zarr: store not found" in r.stderr and "Traceback" not in r.stderr
     else:
-        assert hash_tree(path) == (prev if expect == "previous" else pca8)
-        open_store(path, PCA)  # complete and valid
+        assert hash_tree(path) == (prev if expect == "previous" else views2)
+        open_store(path, VIEWS)  # complete and valid
     for name in left:  # a temporary is never a valid store under the store's name
-        assert name.startswith(".pca.zarr.")
+        assert name.startswith(".views.zarr.")
         if ".tmp-" in name and fault == "store_write:2":
             with pytest.raises(StoreError):
-                open_store(_art(root) / name, PCA)
+                open_store(_art(root) / name, VIEWS)
     # rerun: finishes, the same bytes as an uninterrupted run, no temporaries left
-    ok(cli(root, "pca", SCENE, "--profile", "tiny8"))
-    assert hash_tree(path) == pca8
+    ok(cli(root, "import", SCENE, "--profile", "holdout2"))
+    assert hash_tree(path) == views2
     assert not leftovers(_art(root))
 
 
@@ -112,21 +117,27 @@ def test_sigkill_while_segment_store_is_open(reference, tmp_path):
 
 @pytest.mark.slow
 def test_stage1_killed_at_60_percent_resumes(reference, tmp_path):
-    """SIGKILL from outside once the 3rd checkpoint (iteration 18 of 30) is on disk; the rerun starts at 18, and
-    the store, PLY, curves and metrics equal the uninterrupted run's bytes."""
+    """SIGKILL from outside once the checkpoint of iteration 18 of 30 is on disk; the rerun starts from there (not
+    from zero), and the store, PLY, curves and metrics equal the uninterrupted run's bytes."""
     root = reference.clone(tmp_path / "root")
     ck = _ckpt(root, "stage1") / "stage1_ckpt.pt"
-    seen: set[int] = set()
+    last = {"id": None, "step": 0}
 
-    def third_checkpoint() -> bool:
+    def checkpoint_at_60_percent() -> bool:
         try:
-            seen.add(os.stat(ck).st_ino)  # each checkpoint is a new file renamed into place
+            st = os.stat(ck)
         except FileNotFoundError:
-            pass
-        return len(seen) >= 3
+            return False
+        if (st.st_ino, st.st_mtime_ns, st.st_size) != last["id"]:  # a new checkpoint was renamed into place
+            last["id"] = (st.st_ino, st.st_mtime_ns, st.st_size)
+            try:
+                last["step"] = int(torch.load(ck, map_location="cpu", weights_only=True)["step"])
+            except FileNotFoundError:
+                return False
+        return last["step"] >= 18
 
     p = start(root, "stage1", SCENE)
-    caught = wait_for(third_checkpoint, p)
+    caught = wait_for(checkpoint_at_60_percent, p, poll=0.01)
     sigkill(p)
     out = output_of(p)
     assert caught and p.returncode == KILLED, out[-2000:]
@@ -134,7 +145,8 @@ def test_stage1_killed_at_60_percent_resumes(reference, tmp_path):
     r = ok(cli(root, "stage1", SCENE))
     m = re.search(r"stage1: resuming from .* at iteration (\d+)/(\d+)", r.stderr)
     assert m, r.stderr
-    assert (int(m.group(1)), int(m.group(2))) == (18, 30)  # 12 of 30 iterations run again, not 30
+    start_at, total = int(m.group(1)), int(m.group(2))
+    assert total == 30 and last["step"] <= start_at < 30 and start_at % 6 == 0  # >= 18 done: not from zero
     assert_same(reference.snap, snapshot(root), ("store:stage1", "stage1.ply", "plots", "metrics:tiny.stage1.json"))
     assert not _ckpt(root, "stage1").exists()
     assert not leftovers(_art(root))
@@ -158,8 +170,11 @@ def test_stage2_killed_at_60_percent_resumes(reference, faulty, tmp_path):
     assert not _ckpt(root, "stage2").exists()
 
 
-@pytest.mark.parametrize("stage,store,now", [("segment", "masks", r"\((\d+) views segmented now, (\d+) from checkpoints\)"),
-                                             ("embed", "features", r"\((\d+) views embedded now\)")])
+PER_VIEW = [("segment", "masks", r"\((\d+) views segmented now, (\d+) from checkpoints\)"),
+            ("embed", "features", r"\((\d+) views embedded now\)")]
+
+
+@pytest.mark.parametrize("stage,store,now", PER_VIEW, ids=[p[0] for p in PER_VIEW])
 def test_per_view_stage_killed_at_60_percent_resumes(reference, faulty, tmp_path, stage, store, now):
     """Killed right after the 5th of 8 per-view checkpoints: the rerun does 3 views, not 8, byte-identical."""
     root = reference.clone(tmp_path / "root")
@@ -175,3 +190,44 @@ def test_per_view_stage_killed_at_60_percent_resumes(reference, faulty, tmp_path
     assert m and int(m.group(1)) == 3, r.stderr
     assert snapshot(root)[f"store:{store}"] == reference.snap[f"store:{store}"]
     assert not _ckpt(root, stage).exists()
+
+
+# ------------------------------------------------------------------------------------------ under dvc repro
+
+@pytest.mark.slow
+def test_dvc_repro_after_sigkill_finishes_with_the_same_bytes(graphs, tmp_path):
+    """`dvc repro -f stage1@SCENE` SIGKILLed (dvc and its child, as if the job was killed) once stage 1 is 60%
+    done. Retyping the command resumes stage 1 from its checkpoint; `dvc repro` then finds nothing to do
+    (stage 1's outputs came out identical), the bytes equal the uninterrupted run's and `dvc status` is clean.
+    (A plain `dvc repro` right after the kill would instead check the earlier outputs out of the DVC cache.)"""
+    ws = graphs.workspace
+    assert ws.returncodes[SCENE] == 0, ws.outputs[SCENE][-3000:]
+    root = tmp_path / "ws"
+    shutil.copytree(ws.root, root, symlinks=True)
+    ck = _ckpt(root, "stage1") / "stage1_ckpt.pt"
+
+    def sixty_percent() -> bool:
+        try:
+            return int(torch.load(ck, map_location="cpu", weights_only=True)["step"]) >= 18
+        except (FileNotFoundError, RuntimeError, EOFError):
+            return False
+
+    p = subprocess.Popen([str(BIN / "dvc"), "repro", "-f", f"stage1@{SCENE}"], cwd=root, env=env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    caught = wait_for(sixty_percent, p, poll=0.05)
+    os.killpg(p.pid, signal.SIGKILL)
+    out = p.communicate(timeout=60)[0]
+    assert caught and p.returncode == KILLED, out[-2000:]
+    store = _art(root) / "stage1.zarr"
+    assert not store.exists() or hash_tree(store) == graphs.reference.snap["store:stage1"]  # absent or previous
+    dvc = lambda *a: subprocess.run([str(BIN / "dvc"), *a], cwd=root, env=env(), capture_output=True,  # noqa: E731
+                                    text=True, timeout=600)
+    r = dvc("repro", "-f", f"stage1@{SCENE}")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    m = re.search(r"stage1: resuming from .* at iteration (\d+)/30", r.stdout + r.stderr)
+    assert m and int(m.group(1)) >= 18, (r.stdout + r.stderr)[-3000:]
+    r = dvc("repro", f"metrics@{SCENE}")
+    assert r.returncode == 0 and "Running stage" not in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]
+    assert_same(graphs.reference.snap, snapshot(root, SCENE))
+    st = dvc("status", "--json")
+    assert st.returncode == 0 and st.stdout.strip() in ("", "{}"), st.stdout + st.stderr
