@@ -15,14 +15,6 @@ from pipeline.query import (Selection3DConfig, classify_gaussians, commutation_c
 from pipeline.relevance import relevancy, relevancy_reference
 
 
-@pytest.fixture(autouse=True)
-def _one_cpu_thread():
-    """These tensors are tiny: intra-op threads only fight other test processes on a shared 2-core runner
-    (measured: stage-2 tests 6 s with one thread, 95 s with two under load)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _module(seed: int, d: int = 8, D: int = 32, n_codes: int = 10) -> CodebookAttention:

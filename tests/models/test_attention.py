@@ -11,14 +11,6 @@ from pipeline.models.attention import (CodebookAttention, DecoderState, FoldedAt
                                        attention_entropy, random_codebook)
 
 
-@pytest.fixture(autouse=True)
-def _one_cpu_thread():
-    """These tensors are tiny: intra-op threads only fight other test processes on a shared 2-core runner
-    (measured: stage-2 tests 6 s with one thread, 95 s with two under load)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _module(seed: int = 0, d: int = 16, D: int = 64, n_codes: int = 12) -> CodebookAttention:

@@ -12,14 +12,6 @@ from pipeline.models.attention import random_codebook
 from pipeline.train.stage2 import PixelPoolBuilder, Stage2Config, Stage2Data, Stage2Level, train_stage2
 
 
-@pytest.fixture(autouse=True)
-def _one_cpu_thread():
-    """These tensors are tiny: intra-op threads only fight other test processes on a shared 2-core runner
-    (measured: stage-2 tests 6 s with one thread, 95 s with two under load)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _synthetic(seed: int = 0, n_codes: int = 8, D: int = 64, d: int = 16, V: int = 4, H: int = 24, W: int = 32,
