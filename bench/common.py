@@ -155,6 +155,47 @@ def peak_memory(device: torch.device) -> Iterator[dict[str, float | None]]:
         m["reserved_gb"] = torch.cuda.max_memory_reserved(device) / 2**30
 
 
+def profile_fn(fn: Callable[[], object], device: torch.device, *, steps: int, top: int = 25) -> dict[str, Any]:
+    """Where the time of `steps` calls of fn() goes: torch.profiler's operators and kernels, sorted by device
+    (or, on CPU, self CPU) time, as per-call milliseconds. The answer to "where does the time go" is this
+    table, not a guess; it also lands in the JSON so a run can be read later."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()  # warm (allocator, autotuning) outside the window
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    sync(device)
+    t0 = time.perf_counter()
+    with profile(activities=acts) as prof:
+        for _ in range(steps):
+            fn()
+        sync(device)
+    wall_ms = (time.perf_counter() - t0) * 1e3 / steps
+    cuda = device.type == "cuda"
+    rows = []
+    for e in prof.key_averages():
+        if cuda and e.device_type != torch.autograd.DeviceType.CUDA:
+            continue  # kernels only: an operator's device time is its kernels' (counted once, by kernel)
+        us = getattr(e, "self_device_time_total", 0.0) if cuda else e.self_cpu_time_total
+        if us > 0:
+            rows.append({"name": e.key[:90], "ms_per_call": us / 1e3 / steps, "calls_per_call": e.count / steps})
+    rows.sort(key=lambda r: -r["ms_per_call"])
+    total = sum(r["ms_per_call"] for r in rows)
+    for r in rows:
+        r["share"] = r["ms_per_call"] / total if total else 0.0
+    return {"steps": steps, "wall_ms_per_call": wall_ms, "busy_ms_per_call": total,
+            "clock": "self device time" if cuda else "self CPU time", "top": rows[:top]}
+
+
+def profile_table(title: str, prof: dict[str, Any], top: int = 15) -> str:
+    lines = [f"### {title}: {prof['wall_ms_per_call']:.2f} ms/call wall, {prof['busy_ms_per_call']:.2f} ms "
+             f"{prof['clock']} per call", "", "| kernel / op | ms per call | share | launches per call |",
+             "|---|---:|---:|---:|"]
+    for r in prof["top"][:top]:
+        lines.append(f"| `{r['name']}` | {r['ms_per_call']:.3f} | {100 * r['share']:.1f}% | "
+                     f"{r['calls_per_call']:.1f} |")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------------ command line
 def parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)

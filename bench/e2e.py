@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import shutil
 import sys
 from dataclasses import asdict
@@ -55,7 +56,7 @@ def ensure_scene(scene_dir: Path, cfg: SynthConfig, device: torch.device) -> flo
     if meta.is_file() and json.loads(meta.read_text()).get("config") == want:
         return None
     with wall(device) as w:
-        write_lerf_scene(scene_dir, cfg)
+        write_lerf_scene(scene_dir, cfg, workers=os.cpu_count() or 1)
     return w["s"]
 
 
@@ -87,14 +88,26 @@ def run_stage(module: str, scene: str, params: Path, root: Path, device: torch.d
     return w["s"], mem["gb"]
 
 
-def prepare(root: Path, smoke: bool, seed: int, n_views: int | None, device: torch.device) -> tuple[str, Path, dict]:
-    """Scene + params + preprocessing stores -> (scene name, params path, {step: seconds})."""
+def prepare(root: Path, smoke: bool, seed: int, n_views: int | None, device: torch.device,
+            reuse: bool = False) -> tuple[str, Path, dict]:
+    """Scene + params + preprocessing stores -> (scene name, params path, {step: seconds}).
+
+    reuse=True keeps the preprocessing stores of an earlier run with the same scene config and params file
+    (prep.json records them), so a machine that can run only ~10 minutes per command can prepare in one
+    command and time the stages in the next; reused steps report None."""
     scene = "smoke" if smoke else "lerf_large"
     cfg = synth_config(smoke, seed, n_views)
     times = {"synth_s": ensure_scene(root / "data" / "scenes" / scene, cfg, device)}
     params = write_params(root, scene, device, smoke)
-    for m in PREP:
-        times[f"{m}_s"] = run_stage(m, scene, params, root, device)[0]
+    stamp = {"synth": json.loads(json.dumps(asdict(cfg))), "params": params.read_text()}
+    done = root / "prep.json"
+    if reuse and times["synth_s"] is None and done.is_file() and json.loads(done.read_text()) == stamp:
+        times.update({f"{m}_s": None for m in PREP})
+    else:
+        done.unlink(missing_ok=True)
+        for m in PREP:
+            times[f"{m}_s"] = run_stage(m, scene, params, root, device)[0]
+        done.write_text(json.dumps(stamp))
     return scene, params, {"synth": asdict(cfg), "times": times}
 
 
@@ -103,11 +116,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--root", type=Path, default=None, help="where the scene and its stores live "
                    "(default bench/out/e2e, or bench/out/e2e_smoke)")
     p.add_argument("--views", type=int, default=None, help="override the scene's view count (default 200)")
-    p.add_argument("--stages", default="stage1,stage2", help="timed stages, in order (stage1,stage2[,query])")
+    p.add_argument("--stages", default="stage1,stage2", help="timed stages, in order (stage1,stage2[,query]); "
+                   "'' only prepares")
+    p.add_argument("--reuse-prep", action="store_true", help="keep the preprocessing stores of an earlier run "
+                   "with the same scene and params (see prepare)")
     args = p.parse_args(argv)
     device = setup(args)
     root = (args.root or ROOT / "bench" / "out" / ("e2e_smoke" if args.smoke else "e2e")).resolve()
-    scene, params, prep = prepare(root, args.smoke, args.seed, args.views, device)
+    scene, params, prep = prepare(root, args.smoke, args.seed, args.views, device, args.reuse_prep)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
     rep = Report("e2e", device, list(argv if argv is not None else sys.argv[1:]),
                  {"smoke": args.smoke, "root": str(root), "scene": scene, "params": str(params), "stages": stages,
@@ -119,9 +135,13 @@ def main(argv: list[str] | None = None) -> dict:
         peak = max(peak, gb or 0.0)
         rep.add(f"{s}_wall_s", f"{s} wall time", secs, "s", TARGETS.get(s, ""))
         rep.add(f"{s}_peak_gb", f"{s} peak GPU memory", gb, "GB", TARGETS["peak"])
-    rep.add("total_wall_s", " + ".join(stages) + " wall time", total, "s", TARGETS["total"])
-    rep.add("peak_gb", "peak GPU memory over the stages", peak if device.type == "cuda" else None, "GB",
-            TARGETS["peak"])
+    for k, secs in prep["times"].items():
+        rep.add(f"prep_{k}", f"preprocessing: {k[:-2]} wall time (not a target)", secs, "s",
+                note="" if secs is not None else "cached from an earlier run")
+    if stages:
+        rep.add("total_wall_s", " + ".join(stages) + " wall time", total, "s", TARGETS["total"])
+        rep.add("peak_gb", "peak GPU memory over the stages", peak if device.type == "cuda" else None, "GB",
+                TARGETS["peak"])
     return rep.finish(args.out)
 
 

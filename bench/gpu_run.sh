@@ -13,16 +13,19 @@
 #                     TORCH_EXTENSIONS_DIR/gsplat_cuda/ does not work: torch's loader runs ninja there, which
 #                     rebuilds all 30 objects because they are missing.) Without FILE, or if it fails to load,
 #                     gsplat JIT-compiles (about 1 min with TORCH_CUDA_ARCH_LIST=9.0 and 16 jobs).
-#   --only LIST       comma-separated subset of: tests,stage1,query,preprocess,e2e (default: all, in that order)
+#   --only LIST       comma-separated subset of: tests,stage1,query,preprocess,e2e,parity (default: all but
+#                     parity, in that order; parity = bench/parity.py, the demo scene's dvc.yaml commands here
+#                     vs the committed CPU metrics)
 #   --commit SHA      recorded in the JSON when the tree has no .git (sets OPENGAFF_COMMIT)
 #   --step-timeout S  stop any one step after S seconds (default: no limit)
 #   --smoke           tiny sizes; without CUDA the gsplat step is skipped (a dry run on a CPU machine)
 #
 # Environment: WHEELS and GSPLAT_CUDA_SO (defaults of the two options), PYTHON (default python3), GPU_RUN_WORK
 # (default /tmp/opengaff-gpu-run), TORCH_CUDA_ARCH_LIST (default: the GPU's capability), MAX_JOBS (default: nproc),
-# TORCH_EXTENSIONS_DIR (default $WORK/torch_extensions).
+# TORCH_EXTENSIONS_DIR (default $WORK/torch_extensions); <BENCH>_ARGS (e.g. E2E_ARGS="--stages ''",
+# STAGE1_ARGS="--profile 10"): extra arguments for one bench script.
 # Writes only under OUT_DIR, $GPU_RUN_WORK and bench/out/; changes no GPU setting; needs no network.
-# OUT_DIR gets at most 7 files: gpu_run.log, pytest_gpu.log, <bench>.json x 4, gsplat_cuda.so.gz (after a compile).
+# OUT_DIR gets gpu_run.log, pytest_gpu.log, one <bench>.json per bench run, gsplat_cuda.so.gz (after a compile).
 set -uo pipefail
 
 usage() { awk 'NR > 1 && !/^#/ {exit} NR > 1 {sub(/^# ?/, ""); print}' "$0"; exit 2; }
@@ -170,8 +173,10 @@ if wants tests; then
   PYTEST="'$PY' -m pytest -m gpu -q -p no:cacheprovider tests"
   step tests bash -c "set -o pipefail; $PYTEST 2>&1 | tee '$OUT/pytest_gpu.log'"
 fi
-for b in stage1 query preprocess e2e; do
-  if wants "$b"; then step "$b" "$PY" -m "bench.$b" --out "$OUT" $SMOKE; fi
+for b in stage1 query preprocess e2e parity; do
+  var="${b^^}_ARGS"  # e.g. E2E_ARGS="--stages '' " STAGE1_ARGS="--profile 10": extra arguments for one script
+  eval "extra=(${!var:-})"
+  if wants "$b"; then step "$b" "$PY" -m "bench.$b" --out "$OUT" $SMOKE "${extra[@]}"; fi
 done
 
 echo; echo "=== summary ($OUT)"; printf '%s\n' "${SUMMARY[@]}"

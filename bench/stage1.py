@@ -3,7 +3,7 @@
 One Stage1Trainer over N random Gaussians in the frusta of the LERF-sized camera ring (988x731, SH degree 3,
 one view per step, the trainer's own init for scenes without sparse points). Densification is off so every mode
 sees the same N: steps [0, F) are the appearance-only phase, steps [F, 2F) the joint phase (field + semantic
-rasterization + L_LD). The baseline is a minimal 3DGS loop on the same Gaussians: gsplat.rasterization
+rasterization + L_LD), steps [2F, 3F) the joint phase with the field MLP on every Gaussian. The baseline is a minimal 3DGS loop on the same Gaussians: gsplat.rasterization
 (on CPU: our torch backend), the same 0.8 L1 + 0.2 D-SSIM loss, backward, one fused Adam per tensor.
 Overhead = joint / plain. `--full` also times a full stage-1 run (30k iterations, densification) through
 bench/e2e's LERF-sized scene.
@@ -14,6 +14,7 @@ bench/e2e's LERF-sized scene.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -23,7 +24,7 @@ if __package__ in (None, ""):
 import numpy as np
 import torch
 
-from bench.common import Report, lerf_cameras_np, parser, peak_memory, setup, time_fn
+from bench.common import Report, lerf_cameras_np, parser, peak_memory, profile_fn, profile_table, setup, time_fn
 from pipeline.losses import photometric_loss
 from pipeline.models.gaussians import GAUSSIAN_KEYS
 from pipeline.train.stage1 import Stage1Config, Stage1Data, Stage1Trainer
@@ -92,6 +93,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--views", type=int, default=None, help="training views (default 16; smoke 3)")
     p.add_argument("--iters", type=int, default=None, help="timed steps per repeat (default 50; smoke 2)")
     p.add_argument("--full", action="store_true", help="also time a full stage-1 run on bench/e2e's scene")
+    p.add_argument("--profile", type=int, default=None, metavar="STEPS",
+                   help="profile STEPS joint and STEPS plain steps (torch.profiler; default 5 on CUDA, 0 on CPU)")
     args = p.parse_args(argv)
     dev = setup(args)
     n = args.gaussians or (1500 if args.smoke else 1_000_000)
@@ -99,8 +102,10 @@ def main(argv: list[str] | None = None) -> dict:
     views = args.views or (3 if args.smoke else 16)
     iters = args.iters or (2 if args.smoke else 50)
     warmup, repeats = (1, 2) if args.smoke else (10, 3)
+    n_prof = args.profile if args.profile is not None else (5 if dev.type == "cuda" and not args.smoke else 0)
     phase = warmup + repeats * iters
-    cfg = Stage1Config(iterations=2 * phase, feature_start=phase, densify_until=0, sh_degree=3, sh_degree_interval=1,
+    cfg = Stage1Config(iterations=3 * phase + (n_prof + 1 if n_prof else 0), feature_start=phase, densify_until=0,
+                       sh_degree=3, sh_degree_interval=1,
                        random_init_points=n, log_every=10**9, ckpt_every=0, seed=args.seed)
     data = synthetic_data(views, W, H, len(cfg.levels), cfg.ld_dim, args.seed)
     with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
@@ -113,25 +118,39 @@ def main(argv: list[str] | None = None) -> dict:
     init = {k: v.detach().cpu().clone() for k, v in tr.params.items()}  # the plain loop starts from the same scene
     step = iter(range(cfg.iterations))
     modes = {}
-    for key in ("appearance", "joint"):  # steps [0, phase) then [phase, 2 phase)
+    for key in ("appearance", "joint", "joint_allfield"):  # steps [0, phase), [phase, 2 phase), [2 phase, 3 phase)
+        tr.cfg = dataclasses.replace(cfg, field_visible_only=key != "joint_allfield")
         with peak_memory(dev) as mem:
             t = time_fn(lambda: tr.train_step(next(step)), dev, warmup=warmup, iters=iters, repeats=repeats)
         modes[key] = (t, mem["gb"])
+    tr.cfg = cfg
+    profiles = {}
+    if n_prof:  # the joint phase goes on past the timed steps, same N, same views
+        profiles["joint"] = profile_fn(lambda: tr.train_step(next(step)), dev, steps=n_prof)
     plain = PlainLoop(init, tr)
     del tr  # its optimizer states, field and LD maps are not part of the baseline's memory
     with peak_memory(dev) as mem:
         t = time_fn(plain, dev, warmup=warmup, iters=iters, repeats=repeats)
     modes["plain"] = (t, mem["gb"])
+    if n_prof:
+        profiles["plain"] = profile_fn(plain, dev, steps=n_prof)
     names = {"plain": "plain 3DGS step (" + ("gsplat" if dev.type == "cuda" else "torch backend") + ")",
-             "appearance": "stage 1, appearance-only phase", "joint": "stage 1, with the feature field"}
+             "appearance": "stage 1, appearance-only phase", "joint": "stage 1, with the feature field",
+             "joint_allfield": "stage 1, with the feature field on every Gaussian (field_visible_only: false)"}
     plain_ms = modes["plain"][0].median
-    for key in ("plain", "appearance", "joint"):
+    for key in ("plain", "appearance", "joint", "joint_allfield"):
         t, gb = modes[key]
         rep.add(f"{key}_ms", f"{names[key]}: ms/iteration", t.median, "ms", extra=t.as_dict())
         rep.add(f"{key}_peak_gb", f"{names[key]}: peak GPU memory", gb, "GB", TARGET_PEAK)
     rep.add("overhead_joint", "feature-field overhead (joint / plain)", modes["joint"][0].median / plain_ms, "x",
             TARGET_OVERHEAD)
+    rep.add("overhead_joint_allfield", "overhead with the field on every Gaussian",
+            modes["joint_allfield"][0].median / plain_ms, "x")
     rep.add("overhead_appearance", "appearance phase / plain", modes["appearance"][0].median / plain_ms, "x")
+    if profiles:
+        rep.config["profiles"] = profiles
+        for key, prof in profiles.items():
+            print(profile_table(f"profile, {names[key]}", prof), end="\n\n")
     if args.full:
         from bench import e2e
 

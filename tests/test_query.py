@@ -2,7 +2,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -192,21 +191,6 @@ def test_commutation_check():
 
 
 # ------------------------------------------------------------------------------------------ GPU speed
-def _bench(fn, reps: int = 20) -> float:
-    for _ in range(3):
-        fn()
-    torch.cuda.synchronize()
-    ts = []
-    for _ in range(reps):
-        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        fn()
-        b.record()
-        torch.cuda.synchronize()
-        ts.append(a.elapsed_time(b))
-    return float(np.median(ts))
-
-
 def _gpu_scene(n: int, W: int, H: int):
     g = torch.Generator(device="cuda").manual_seed(0)
     f = 0.9 * W
@@ -221,7 +205,9 @@ def _gpu_scene(n: int, W: int, H: int):
 
 
 @pytest.mark.gpu
-def test_query_speed_on_cuda():
+def test_fast_relevancy_equals_direct_at_1m_gaussians_on_cuda():
+    """The fast 2D relevancy (A . (V t), fp16 folds) against the direct 512-D path on a 1M-Gaussian 988x731 LD
+    render, and the 3D selection over 1M x 3 levels runs. Speed lives in bench/query.py, not here."""
     from pipeline.render import rasterize
 
     W, H, N, d, D, Nc = 988, 731, 1_000_000, 16, 512, 64
@@ -230,24 +216,10 @@ def test_query_speed_on_cuda():
     mod = CodebookAttention(d, D, Nc, codebook_init=random_codebook(Nc, D, 0)).cuda().eval()
     pos, neg = F.normalize(torch.randn(5, D, device="cuda"), dim=-1), F.normalize(torch.randn(4, D, device="cuda"),
                                                                                    dim=-1)
-
-    def render():
-        return rasterize(means, quats, scales, opac, m, vm[None], K[None], W, H)[0][0]   # [H, W, d]
-
-    t_render = _bench(render)
-    ld = render()
-    t_full = _bench(lambda: language_features(render(), mod))                         # 512-D map, fp16
-    t_rel = _bench(lambda: relevancy_maps(render()[None], [mod], pos, neg))
-    t_rel_direct = _bench(lambda: relevancy_maps(ld[None], [mod], pos, neg, fast=False), reps=5)
-    m3 = m[None].expand(3, N, d)
-    cfg = Selection3DConfig()
-    t_3d = _bench(lambda: select_gaussians(gaussian_relevancy(m3, [mod] * 3, pos, neg), cfg))
+    ld = rasterize(means, quats, scales, opac, m, vm[None], K[None], W, H)[0][0]  # [H, W, d]
+    assert ld.shape == (H, W, d) and float(ld.abs().max()) > 0
     fast = relevancy_maps(ld[None], [mod], pos, neg)
     ref = relevancy_maps(ld[None], [mod], pos, neg, fast=False)
-    err = float((fast - ref).abs().max())
-    print(f"\n{torch.cuda.get_device_name()}: LD render {t_render:.2f} ms; render + 512-D map (fp16) {t_full:.2f} ms "
-          f"({1000 / t_full:.0f} fps); render + fast relevancy {t_rel:.2f} ms ({1000 / t_rel:.0f} fps); direct "
-          f"relevancy (no render) {t_rel_direct:.2f} ms; 3D query 1M x 3 levels + selection {t_3d:.2f} ms; "
-          f"|fast - direct| max {err:.2e}")
-    assert err < 2e-2
-    assert 1000 / t_full >= 200 and t_3d <= 20
+    assert float((fast - ref).abs().max()) < 2e-2
+    sel = select_gaussians(gaussian_relevancy(m[None].expand(3, N, d), [mod] * 3, pos, neg), Selection3DConfig())
+    assert sel.selected.shape == (5, N) and sel.selected.dtype == torch.bool

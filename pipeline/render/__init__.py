@@ -19,7 +19,7 @@ from pipeline.render.projection import project_gaussians
 
 RenderBackend = Literal["auto", "gsplat", "torch"]
 
-__all__ = ["RenderBackend", "rasterize"]
+__all__ = ["RenderBackend", "footprint_mask", "rasterize"]
 
 
 def rasterize(
@@ -70,3 +70,40 @@ def rasterize(
         near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, radius_clip=radius_clip,
         backgrounds=backgrounds, absgrad=absgrad, proj=proj,
     )  # fmt: skip
+
+
+def footprint_mask(
+    means: Tensor,  # [N, 3]
+    quats: Tensor,  # [N, 4]
+    scales: Tensor,  # [N, 3] activated
+    viewmats: Tensor,  # [C, 4, 4]
+    Ks: Tensor,  # [C, 3, 3]
+    width: int,
+    height: int,
+    *,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    backend: RenderBackend = "auto",
+) -> Tensor:
+    """Gaussians that `rasterize` could draw in at least one of these views with ANY opacity <= 1 -> bool [N].
+
+    Why: per-Gaussian work whose only consumer is one rasterization (the feature field before the LD render)
+    need only run on this set. Every opacity-dependent cull of gsplat's projection (alpha < 1/255, the
+    opacity-tightened 3-sigma box) only removes Gaussians, so projecting as if every opacity were 1 gives a
+    superset of the Gaussians any real opacity draws: results are unchanged, only the work shrinks."""
+    import torch
+
+    chosen = ("gsplat" if means.is_cuda else "torch") if backend == "auto" else backend
+    with torch.no_grad():
+        if chosen == "gsplat" and means.shape[0] > 0:
+            from gsplat import fully_fused_projection  # lazy, CUDA only (see gsplat_backend)
+
+            radii = fully_fused_projection(means, None, quats, scales, viewmats, Ks, int(width), int(height),
+                                           eps2d=eps2d, near_plane=near_plane, far_plane=far_plane,
+                                           packed=False)[0]  # [C, N, 2], no opacity: the widest box
+        else:
+            radii = project_gaussians(means, quats, scales, means.new_ones(means.shape[0]), viewmats, Ks, width,
+                                      height, eps2d=eps2d, near_plane=near_plane, far_plane=far_plane,
+                                      radius_clip=0.0).radii  # [C, N, 2]
+        return (radii > 0).all(-1).any(0)  # [N]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import multiprocessing
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -89,8 +91,31 @@ def objects_json(scene: SceneGeometry) -> dict:
     return {"objects": [{"id": k, "name": names[k]} for k in sorted(names)]}
 
 
-def write_lerf_scene(out_dir: Path, cfg: SynthConfig) -> SynthSummary:
-    """Render and write a complete LERF-OVS-layout scene into out_dir (replaced atomically)."""
+_SCENE: SceneGeometry | None = None  # set in pool workers (forked from the parent, which set it)
+
+
+def _cast_view(cam: SynthCamera) -> tuple[Hits, np.ndarray, np.ndarray]:
+    hits = cast(_SCENE, cam)
+    rgb, ids = render_hits(_SCENE, cam, hits)
+    return hits, rgb, ids
+
+
+def _rendered_views(scene: SceneGeometry, cams: list[SynthCamera], workers: int) -> Iterator[tuple]:
+    """(hits, rgb, ids) per camera, in camera order. Ray casting is the slow part (seconds per LERF-sized view)
+    and each view depends only on (scene, camera), so `workers` > 1 forked processes cast views in parallel;
+    the seeded point sampling stays in the parent, in view order, so the scene is the same for any count."""
+    global _SCENE
+    _SCENE = scene
+    if workers <= 1 or len(cams) < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        yield from map(_cast_view, cams)
+        return
+    with multiprocessing.get_context("fork").Pool(min(workers, len(cams))) as pool:
+        yield from pool.imap(_cast_view, cams)
+
+
+def write_lerf_scene(out_dir: Path, cfg: SynthConfig, workers: int = 1) -> SynthSummary:
+    """Render and write a complete LERF-OVS-layout scene into out_dir (replaced atomically); `workers`
+    processes ray-cast the views (the files are identical for any count)."""
     cfg.validate()
     if cfg.kind != "lerf":
         raise ParamError(f"synth config field 'kind': write_lerf_scene needs 'lerf', got {cfg.kind!r}")
@@ -107,9 +132,9 @@ def write_lerf_scene(out_dir: Path, cfg: SynthConfig) -> SynthSummary:
         rec = pycolmap.Reconstruction()
         rec.add_camera_with_trivial_rig(camera_model(cfg))
         labels: list[np.ndarray] = []
+        views = _rendered_views(scene, cams, workers)
         for v, cam in track(list(enumerate(cams)), desc="synth views"):
-            hits = cast(scene, cam)
-            rgb, ids = render_hits(scene, cam, hits)
+            hits, rgb, ids = next(views)
             name = frame_name(v)
             stem = name[:-4]
             write_png(tmp / "images" / name, rgb)

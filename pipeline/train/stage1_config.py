@@ -69,6 +69,9 @@ class Stage1Config:
     levels: tuple[str, ...] = ("s", "m", "l")
     ld_dim: int = 16
     field_bf16: bool = True  # bf16 autocast for the field MLP on CUDA (ignored on CPU, which stays fp32)
+    # the field MLP only on Gaussians the step's views can draw (render.footprint_mask): the same maps, less work;
+    # False runs it on every Gaussian (the obvious path; bench/stage1.py times both)
+    field_visible_only: bool = True
     # ablation switches (paper §4); the defaults are the full method
     # "contrastive" (w/o LD supervision): supervised-contrastive loss over SAM mask ids on the rendered LD map
     # instead of L_LD against the PCA codes (pipeline.losses.mask_contrastive_loss), weighted by lambda_ld
@@ -148,7 +151,7 @@ class Stage1Config:
         if self.feature_source not in ("field", "per_gaussian"):
             bad("feature_source", "must be 'field' or 'per_gaussian'")
         for name in ("absgrad", "revised_opacity", "fix_opacity_reset", "field_bf16", "frozen_points",
-                     "semantic_opacity"):
+                     "semantic_opacity", "field_visible_only"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a boolean")
         return self

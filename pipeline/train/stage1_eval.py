@@ -19,7 +19,7 @@ from pipeline.errors import InputError
 from pipeline.losses import psnr, ssim
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.models.gaussians import gaussians_from_numpy
-from pipeline.render import rasterize
+from pipeline.render import footprint_mask, rasterize
 
 
 def sh_degree_of(gaussians: Mapping[str, Tensor]) -> int:
@@ -76,13 +76,23 @@ def ld_features_of(gaussians: Mapping[str, Tensor], field: GaussianFeatureField 
 def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures, Ks: Tensor,
               w2c: Tensor, width: int, height: int, level: int, *, near_plane: float = 0.01,
               far_plane: float = 1e10, backend: str = "auto", bf16: bool = False,
-              semantic_opacity: bool = True) -> Tensor:
+              semantic_opacity: bool = True, visible_only: bool = True) -> Tensor:
     """The rendered LD map M_hat of one level (index into the trained levels) for C views -> [C, H, W, d].
 
     semantic_opacity=False rasterizes with the appearance opacity (only the training of that ablation needs it:
     its stored sem_opacities are a copy of the opacities). Gradients flow if the caller has them enabled (wrap
-    in torch.no_grad() for inference)."""
-    m = ld_features_of(gaussians, field, level, bf16)  # [N, d]
+    in torch.no_grad() for inference). visible_only=True evaluates the field on `footprint_mask`'s Gaussians
+    only (the same map; visible_only=False is the slow, obvious path the tests compare it with)."""
+    g = gaussians
+    if isinstance(field, PerGaussianFeatures) or not visible_only:
+        m = ld_features_of(g, field, level, bf16)  # [N, d]
+    else:  # the field MLP only where the render can use it (same image: the rest is never drawn)
+        n = g["means"].shape[0]
+        idx = footprint_mask(g["means"], g["quats"], torch.exp(g["scales"]), w2c, Ks, width, height,
+                             near_plane=near_plane, far_plane=far_plane, backend=backend).nonzero()[:, 0]  # [n_vis]
+        sub = {"means": g["means"][idx], "sh0": g["sh0"][idx]}  # [n_vis, ...]
+        m_vis = ld_features_of(sub, field, level, bf16)  # [n_vis, d]
+        m = m_vis.new_zeros(n, m_vis.shape[1]).index_copy(0, idx, m_vis)  # [N, d], zeros never drawn
     return render_features(gaussians, m, Ks, w2c, width, height, near_plane=near_plane,
                            far_plane=far_plane, backend=backend, semantic_opacity=semantic_opacity)
 

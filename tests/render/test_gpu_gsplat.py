@@ -12,7 +12,6 @@ Run: `pytest -m gpu tests/render/test_gpu_gsplat.py -s` (prints the measured dif
 
 from __future__ import annotations
 
-import time
 
 import pytest
 import torch
@@ -111,15 +110,3 @@ def test_auto_is_gsplat_on_cuda_and_empty_scene_works() -> None:
     img, alpha, info = rasterize(*e.args(), **e.kwargs(), backend="gsplat")
     assert torch.all(alpha == 0) and torch.equal(img, e.backgrounds[:, None, None, :].expand_as(img))
 
-
-def test_print_gpu_timings() -> None:
-    """Not a benchmark gate: prints fwd+bwd ms of both backends on a 2k-Gaussian 256x192 view."""
-    scene = random_scene(2000, width=256, height=192, channels=19, seed=34)
-    for backend in ["gsplat", "torch"]:
-        _run(scene, backend)
-        torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        for _ in range(5):
-            _run(scene, backend)
-        torch.cuda.synchronize()
-        print(f"[timing] {backend}: {(time.perf_counter() - t0) / 5 * 1000:.1f} ms fwd+bwd (2000 G, 256x192, 19 ch)")

@@ -160,14 +160,16 @@ def test_points_project_onto_their_label(scene_dir: Path) -> None:
 
 def test_deterministic_bytes(tmp_path: Path) -> None:
     cfg = SynthConfig(n_views=5, width=48, height=36, n_points=300, eval_frames=(2, 4), seed=3, point_noise=0.002)
-    a, b = tmp_path / "a", tmp_path / "b"
+    a, b, d = tmp_path / "a", tmp_path / "b", tmp_path / "d"
     write_lerf_scene(a, cfg)
     write_scene(b, cfg)
+    write_lerf_scene(d, cfg, workers=3)  # views ray-cast by 3 forked processes: the same bytes
     fa = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
-    fb = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
-    assert fa == fb and len(fa) > 20
-    for rel in fa:
-        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    for other in (b, d):
+        fb = sorted(p.relative_to(other) for p in other.rglob("*") if p.is_file())
+        assert fa == fb and len(fa) > 20
+        for rel in fa:
+            assert (a / rel).read_bytes() == (other / rel).read_bytes(), (other.name, rel)
     c = tmp_path / "c"
     write_lerf_scene(c, SynthConfig(n_views=5, width=48, height=36, n_points=300, eval_frames=(2, 4), seed=4))
     assert (a / "images" / "frame_00001.png").read_bytes() != (c / "images" / "frame_00001.png").read_bytes()

@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -161,25 +160,3 @@ def test_pixel_pool_only_masked_pixels_and_torch_equals_numpy():
     empty.add_view(ld[0], np.full((10, 12), -1, np.int32))
     with pytest.raises(InputError, match="no masked pixel"):
         empty.finish()
-
-
-@pytest.mark.gpu
-def test_speed_and_memory_on_cuda():
-    """10k iterations of 32,768 pixels, a 13 M-pixel pool (200 views x 65,536), 60k rows, Nc = 64: <= 60 s, <= 8 GB."""
-    dev = torch.device("cuda")
-    rng = np.random.default_rng(0)
-    R, D, d, Nc, P = 60_000, 512, 16, 64, 200 * 65_536
-    feats = rng.standard_normal((R, D)).astype(np.float32)
-    feats /= np.linalg.norm(feats, axis=1, keepdims=True)
-    cb = feats[rng.choice(R, Nc, replace=False)].copy()
-    lv = Stage2Level("s", rng.standard_normal((P, d)).astype(np.float16), rng.integers(0, R, P).astype(np.int32))
-    data = Stage2Data((lv,), feats, cb)
-    torch.cuda.reset_peak_memory_stats()
-    t = time.perf_counter()
-    res = train_stage2(data, Stage2Config(iterations=10_000, log_every=500, ckpt_every=1000), device=dev)
-    torch.cuda.synchronize()
-    el = time.perf_counter() - t
-    peak = torch.cuda.max_memory_allocated() / 2**30
-    print(f"stage2 10k iterations on {torch.cuda.get_device_name()}: {el:.1f} s, peak {peak:.2f} GiB")
-    assert res.levels[0].work_done == 10_000
-    assert el <= 60.0 and peak <= 8.0
