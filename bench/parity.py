@@ -22,10 +22,11 @@ status is 1 when any metric is out of tolerance or missing, 3 when a command fai
 times). CPU runs are deterministic (one torch thread), so on CPU every difference should be 0.
 
     python -m bench.parity [--scene demo] [--root DIR] [--out DIR] [--stages synth,import,...]
-    python -m bench.parity --smoke   # CPU: the same commands with a few iterations; checks the keys, not values
+    python -m bench.parity --smoke   # CPU, ~1 min: the same commands, a few iterations; checks keys, not values
 
 `--smoke` shrinks the scene profile's iteration counts (stage1, stage2, codebook) in the copied params.yaml,
-so the values cannot match the reference: it checks that every compared key is produced and finite.
+so the values cannot match the reference: it checks that every compared key is produced and finite. (On a
+2-core CPU it takes about a minute, two thirds of it the ten interpreters starting and importing torch.)
 """
 
 from __future__ import annotations
@@ -64,8 +65,8 @@ INFO = ("n_gaussians",)  # reported, not judged (densification may legitimately 
 # the scene profile's overrides in --smoke: a few iterations of every trained stage
 SMOKE_PROFILE = {
     "codebook": {"n_init": 1, "max_iter": 10},
-    "stage1": {"iterations": 20, "feature_start": 10, "log_every": 5, "ckpt_every": 0},
-    "stage2": {"iterations": 20, "n_pixels": 256, "pool_per_view": 512, "log_every": 10, "ckpt_every": 10},
+    "stage1": {"iterations": 10, "feature_start": 5, "log_every": 5, "ckpt_every": 0},
+    "stage2": {"iterations": 10, "n_pixels": 256, "pool_per_view": 512, "log_every": 10, "ckpt_every": 10},
 }
 
 
@@ -203,7 +204,7 @@ def compare(reference: dict, result: dict, values: bool = True) -> list[Row]:
     for key in [*ref, *(k for k in res if k not in ref)]:
         tol = tolerance(key)
         r, x = ref.get(key), res.get(key)
-        if tol == "ignore" or isinstance(r, (list, str, bool)) or isinstance(x, (list, str, bool)):
+        if tol == "ignore" or isinstance(r if key in ref else x, (list, str, bool)):  # not a score
             continue
         rn, xn = _num(r), _num(x)
         diff = abs(xn - rn) if rn is not None and xn is not None else None
@@ -216,7 +217,7 @@ def compare(reference: dict, result: dict, values: bool = True) -> list[Row]:
         elif tol == "info" or tol is None:
             ok, note = None, ("info" if tol == "info" else "no stated tolerance")
         elif not values:
-            ok, note = True, "present (values not compared)"
+            ok, note, tol = True, "present; value not compared", None
         elif diff is None:
             ok, note = False, "reference not a finite number"
         else:
@@ -276,7 +277,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for parity.json and the log")
     p.add_argument("--stages", default=None, help="comma-separated subset of dvc.yaml's stages (run in dvc.yaml "
                    "order; default all)")
-    p.add_argument("--smoke", action="store_true", help="a few iterations per trained stage (CPU, under a minute); "
+    p.add_argument("--smoke", action="store_true", help="a few iterations per trained stage (CPU, ~1 min); "
                    "checks that every metric is produced, not its value")
     args = p.parse_args(argv)
     argv = list(argv if argv is not None else sys.argv[1:])
@@ -302,7 +303,10 @@ def main(argv: list[str] | None = None) -> dict:
     prepare_root(root, params, args.scene, args.smoke)
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"].get("scripts", {})
 
+    from pipeline.cli import _configure_threads
     from pipeline.params import ParamsFile, resolve_device
+
+    _configure_threads()  # the stages' torch thread count (OPENGAFF_THREADS, default 1), so the record shows it
 
     pf = ParamsFile.load(root / "params.yaml")
     device = resolve_device(pf.base(pf.profile_of(args.scene)).device)  # what the stages will use

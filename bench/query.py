@@ -27,7 +27,8 @@ if __package__ in (None, ""):
 import numpy as np
 import torch
 
-from bench.common import Report, lerf_cameras_np, parser, peak_memory, random_gaussians, setup, time_fn, wall
+from bench.common import (Report, lerf_cameras_np, parser, peak_memory, profile_fn, profile_table, random_gaussians,
+                          setup, time_fn, wall)
 from pipeline.models.attention import CodebookAttention
 from pipeline.models.field import GaussianFeatureField
 from pipeline.query import (Selection3DConfig, gaussian_relevancy, language_features, relevancy_maps,
@@ -79,10 +80,23 @@ def main(argv: list[str] | None = None) -> dict:
     data = stage2_pool(pool_views * per_view, rows, args.seed)
     with peak_memory(dev) as mem, wall(dev) as w:
         train_stage2(data, s2, dev)
-    del data
     rep.add("stage2_wall_s", f"stage 2 ({len(LEVELS)} levels x {s2.iterations} it)", w["s"], "s", "<= 60 s")
     rep.add("stage2_ms_per_it", "stage 2 per iteration", w["s"] * 1e3 / (len(LEVELS) * s2.iterations), "ms")
     rep.add("stage2_peak_gb", "stage 2 peak GPU memory", mem["gb"], "GB", "<= 8 GB")
+    if dev.type == "cuda":  # the same iterations without the CUDA graph (one level, a tenth of the iterations)
+        one = Stage2Data(data.levels[:1], data.features, data.codebook)
+        eager = replace(s2, iterations=max(100, s2.iterations // 10), cuda_graph=False)
+        with wall(dev) as w:
+            train_stage2(one, eager, dev)
+        rep.add("stage2_eager_ms_per_it", "stage 2 per iteration, eager (cuda_graph: false)",
+                w["s"] * 1e3 / eager.iterations, "ms")
+        prof_cfg = replace(s2, iterations=60, log_every=10, ckpt_every=10)
+        for key, graph in (("graph", True), ("eager", False)):  # where an iteration's GPU time goes
+            rep.config[f"stage2_profile_{key}"] = profile_fn(
+                lambda: train_stage2(one, replace(prof_cfg, cuda_graph=graph), dev), dev, steps=1)
+            print(profile_table(f"profile, stage 2, 60 iterations of one level ({key})",
+                                rep.config[f"stage2_profile_{key}"]), end="\n\n")
+    del data
 
     # ---- a scene to query
     torch.manual_seed(args.seed)

@@ -56,8 +56,11 @@ class Stage2Config:
     seed: int = 0
     log_every: int = 100
     ckpt_every: int = 1000            # must be a multiple of log_every
+    cuda_graph: bool = True           # on CUDA, replay each iteration from a captured CUDA graph (see _Iteration)
 
     def validate(self) -> None:
+        if not isinstance(self.cuda_graph, bool):
+            raise ParamError(f"cuda_graph: must be a boolean, got {self.cuda_graph!r}")
         for name in ("iterations", "n_pixels", "d_h", "mlp_hidden", "pool_per_view", "usage_pixels",
                      "log_every", "ckpt_every"):
             if getattr(self, name) < 1:
@@ -209,7 +212,7 @@ _TERMS = ("cos", "l1", "entropy")   # window columns 0..2 are these terms, 3 the
 def config_hash(cfg: Stage2Config, level: Stage2Level, features: np.ndarray, codebook: np.ndarray) -> str:
     """What determines the trajectory: settings (not iterations / logging cadence) and the exact data."""
     keep = {k: v for k, v in asdict(cfg).items() if k not in ("iterations", "log_every", "ckpt_every",
-                                                              "usage_pixels")}
+                                                              "usage_pixels", "cuda_graph")}
     h = hashlib.sha256(json.dumps({"v": CKPT_VERSION, "cfg": keep, "level": level.name}, sort_keys=True).encode())
     for a in (level.ld, level.row, features, codebook):
         h.update(str((a.dtype.str, a.shape)).encode())
@@ -224,13 +227,76 @@ def _build(cfg: Stage2Config, d: int, D: int, codebook: np.ndarray, seed: int) -
     return CodebookAttention(d, D, codebook.shape[0], cfg.d_h, codebook_init=init, seed=seed)
 
 
-def _optimizer(module: Decoder, cfg: Stage2Config, device: torch.device) -> torch.optim.Adam:
+def _optimizer(module: Decoder, cfg: Stage2Config, device: torch.device, capturable: bool = False
+               ) -> torch.optim.Adam:
     if isinstance(module, CodebookAttention):
         groups = [{"params": [*module.q.parameters(), *module.k.parameters()], "lr": cfg.lr},
                   {"params": [module.codebook], "lr": cfg.lr_codebook}]
     else:
         groups = [{"params": list(module.parameters()), "lr": cfg.lr}]
-    return torch.optim.Adam(groups, fused=device.type == "cuda")
+    return torch.optim.Adam(groups, fused=device.type == "cuda", capturable=capturable)
+
+
+class _Iteration:
+    """One training iteration: sample B pool pixels, losses, backward, Adam; its terms land in `stats`.
+
+    Why a CUDA graph: the iteration is ~60 small kernels on [B, D] tensors, so eagerly the host's launch overhead
+    (~3 ms) outruns the GPU's work (~2 ms). On CUDA (cfg.cuda_graph) the first `warmup` calls run eagerly on a
+    side stream (real iterations, as the CUDA-graph recipe wants), then one iteration is captured and every later
+    call replays it. The pixel sampler's generator is registered with the graph, so each replay draws fresh
+    pixels and `gen.get_state()` stays the resumable state. Any failure to capture falls back to eager calls."""
+
+    def __init__(self, module: Decoder, opt: torch.optim.Optimizer, ld: Tensor, row: Tensor, feats: Tensor,
+                 gen: torch.Generator, n_pixels: int, lam: float, use_graph: bool, warmup: int = 3):
+        self.module, self.opt, self.ld, self.row, self.feats, self.gen = module, opt, ld, row, feats, gen
+        self.B, self.lam, self.warmup = n_pixels, lam, warmup
+        self.stats = torch.zeros(5, dtype=torch.float64, device=ld.device)  # [cos l1 ent loss cosval]
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.use_graph = use_graph and ld.device.type == "cuda"
+        self.calls = 0
+        self.stream = torch.cuda.Stream(ld.device) if self.use_graph else None
+
+    def _body(self) -> None:
+        idx = torch.randint(self.ld.shape[0], (self.B,), generator=self.gen, device=self.ld.device)  # [B]
+        m = self.ld[idx].float()                                                        # [B, d]
+        target = self.feats[self.row[idx].long()]                                       # [B, D]
+        one_minus_cos, l1, ent, _ = _losses(self.module, m, target)
+        loss = one_minus_cos + l1 + self.lam * ent
+        loss.backward()
+        self.opt.step()
+        self.stats.copy_(torch.stack([one_minus_cos, l1, ent, loss, 1.0 - one_minus_cos]).detach().double())
+
+    def __call__(self) -> Tensor:
+        self.calls += 1
+        if self.graph is not None:
+            self.graph.replay()
+            return self.stats
+        if not self.use_graph:
+            self.opt.zero_grad(set_to_none=True)
+            self._body()
+            return self.stats
+        cur = torch.cuda.current_stream(self.ld.device)
+        self.stream.wait_stream(cur)
+        with torch.cuda.stream(self.stream):
+            self.opt.zero_grad(set_to_none=True)
+            self._body()
+        cur.wait_stream(self.stream)
+        if self.calls >= self.warmup:
+            self._capture()
+        return self.stats
+
+    def _capture(self) -> None:
+        try:
+            g = torch.cuda.CUDAGraph()
+            g.register_generator_state(self.gen)
+            self.opt.zero_grad(set_to_none=True)
+            with torch.cuda.graph(g):
+                self._body()
+            self.graph = g
+        except Exception as e:  # an unsupported op or driver: same results, eagerly
+            log(f"stage2: CUDA graph capture failed ({type(e).__name__}: {str(e)[:160]}); running eagerly")
+            self.use_graph, self.graph = False, None
+            torch.cuda.synchronize(self.ld.device)
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
@@ -253,7 +319,8 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
     seed = cfg.seed + 1009 * li
     d, D = level.ld.shape[1], feats.shape[1]
     module = _build(cfg, d, D, codebook, seed).to(device).train()
-    opt = _optimizer(module, cfg, device)
+    graphed = cfg.cuda_graph and device.type == "cuda"
+    opt = _optimizer(module, cfg, device, capturable=graphed)
     gen = torch.Generator(device=device).manual_seed(seed)
     step, curve_rows = 0, []
     ckpt = ckpt_dir / f"stage2_{level.name}.pt" if ckpt_dir is not None else None
@@ -275,7 +342,7 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
 
     ld = torch.from_numpy(level.ld).to(device)                                     # [P, d] fp16
     row = torch.from_numpy(level.row).to(device)                                   # [P] int32
-    P, B, lam = ld.shape[0], cfg.n_pixels, cfg.lambda_entropy
+    B, lam = cfg.n_pixels, cfg.lambda_entropy
     window = torch.zeros(cfg.log_every, 5, dtype=torch.float64, device=device)     # [n, cos l1 ent loss cosval]
     w0, wn, start = step, 0, step
 
@@ -292,17 +359,10 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
         curve_rows.append([float(end), float(mean[3]), float(mean[0] + mean[1]), float(mean[2]), float(mean[4])])
         wn, w0 = 0, end
 
+    iteration = _Iteration(module, opt, ld, row, feats, gen, B, lam, graphed)
     with Progress(cfg.iterations - step, f"stage2:{level.name}") as prog:
         for it in range(step, cfg.iterations):
-            idx = torch.randint(P, (B,), generator=gen, device=device)              # [B]
-            m = ld[idx].float()                                                      # [B, d]
-            target = feats[row[idx].long()]                                          # [B, D]
-            one_minus_cos, l1, ent, _ = _losses(module, m, target)
-            loss = one_minus_cos + l1 + lam * ent
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            window[wn] = torch.stack([one_minus_cos, l1, ent, loss, 1.0 - one_minus_cos]).detach().double()
+            window[wn] = iteration()                                                 # [5] this iteration's terms
             wn += 1
             done = it + 1
             if done % cfg.log_every == 0 or done == cfg.iterations:

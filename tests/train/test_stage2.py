@@ -160,3 +160,23 @@ def test_pixel_pool_only_masked_pixels_and_torch_equals_numpy():
     empty.add_view(ld[0], np.full((10, 12), -1, np.int32))
     with pytest.raises(InputError, match="no masked pixel"):
         empty.finish()
+
+
+@pytest.mark.gpu
+def test_cuda_graph_iterations_equal_eager_and_resume(tmp_path):
+    """The CUDA-graph replay (cfg.cuda_graph) draws the same pixels and takes the same steps as eager CUDA
+    iterations, and a graphed run stopped at a checkpoint resumes to the straight run's result."""
+    data, _, _ = _synthetic(seed=2)
+    cfg = replace(CFG, iterations=100, ckpt_every=50)
+    eager = train_stage2(data, replace(cfg, cuda_graph=False), device="cuda").levels[0]
+    graph = train_stage2(data, cfg, device="cuda").levels[0]
+    np.testing.assert_allclose(graph.curves.loss, eager.curves.loss, rtol=1e-5, atol=1e-6)
+    for k, v in eager.state.arrays.items():
+        np.testing.assert_allclose(graph.state.arrays[k], v, rtol=1e-4, atol=1e-5, err_msg=k)
+    half = train_stage2(data, replace(cfg, iterations=50), device="cuda", ckpt_dir=tmp_path).levels[0]
+    assert half.work_done == 50
+    resumed = train_stage2(data, cfg, device="cuda", ckpt_dir=tmp_path).levels[0]
+    assert resumed.work_done == 50
+    np.testing.assert_allclose(resumed.curves.loss, graph.curves.loss, rtol=1e-5, atol=1e-6)
+    for k, v in graph.state.arrays.items():
+        np.testing.assert_allclose(resumed.state.arrays[k], v, rtol=1e-4, atol=1e-5, err_msg=k)
