@@ -19,7 +19,8 @@ Tolerances (absolute, |this run - reference| <= tol; a key missing from this run
 `per_class` subtrees and counts (n_views, n_pairs, n_valid, n_hits, level_counts, ...) are not compared;
 n_gaussians is reported as information. A number with no stated tolerance is listed but not judged. The exit
 status is 1 when any metric is out of tolerance or missing, 3 when a command fails (the JSON is written both
-times). CPU runs are deterministic (one torch thread), so on CPU every difference should be 0.
+times). On CPU (one torch thread) a run repeats itself bit for bit, so a CPU run of the commit that made the
+reference should give differences of 0; small non-zero ones on CPU point to code changed since (dvc.lock).
 
     python -m bench.parity [--scene demo] [--root DIR] [--out DIR] [--stages synth,import,...]
     python -m bench.parity --smoke   # CPU, ~1 min: the same commands, a few iterations; checks keys, not values
@@ -51,7 +52,6 @@ from typing import Any
 if __package__ in (None, ""):  # `python bench/parity.py` as well as `python -m bench.parity`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import torch
 import yaml
 
 from bench.common import DEFAULT_OUT, ROOT, Report
@@ -215,7 +215,7 @@ def compare(reference: dict, result: dict, values: bool = True) -> list[Row]:
         elif key not in ref:
             ok, note = None, "not in the reference"
         elif tol == "info" or tol is None:
-            ok, note = None, ("info" if tol == "info" else "no stated tolerance")
+            ok, note = None, ("" if tol == "info" else "no stated tolerance")
         elif not values:
             ok, note, tol = True, "present; value not compared", None
         elif diff is None:
