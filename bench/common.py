@@ -250,7 +250,8 @@ class Report:
         if value is None and unit == "GB" and not note:
             note = "GPU memory: not measured on CPU"
         self.rows.append(Row(what, value, unit, target, note))
-        self.results[key] = {"value": value, "unit": unit, "target": target, **(extra or {})}
+        self.results[key] = {"value": value, "unit": unit, "target": target, "what": what, "note": note,
+                             **(extra or {})}
 
     def as_dict(self) -> dict[str, Any]:
         cmd = [Path(sys.executable).name, "-m", f"bench.{self.bench}", *self.argv]

@@ -98,3 +98,23 @@ def test_timing_and_json_helpers():
     table = rep.table()
     assert "| a figure | 2 | ms | <= 3 ms |" in table and "not measured on CPU" in table
     assert not math.isnan(rep.results["k"]["value"])
+
+
+def test_report_quotes_the_json_and_judges_targets(tmp_path):
+    from bench import report
+
+    assert report.target_met(300.0, "s", "<= 6 min (360 s)") is True
+    assert report.target_met(400.0, "s", "<= 6 min (360 s)") is False
+    assert report.target_met(2.4, "x", "<= 1.2x") is False
+    assert report.target_met(250.0, "fps", ">= 200 fps") is True
+    assert report.target_met(3.0, "GB", "<= 8 GB") is True
+    assert report.target_met(3.0, "ms", "<= 8 GB") is None  # other unit family: not judged
+    assert report.target_met(None, "GB", "<= 8 GB") is None
+    doc = stage1.main(["--smoke", "--out", str(tmp_path)])
+    text = report.main([str(tmp_path / "stage1.json")])
+    lines = text.splitlines()
+    assert len(lines) == 2 + len(doc["results"])
+    assert "feature-field overhead (joint / plain)" in text and "bench.stage1 --smoke" in text
+    ov = doc["results"]["overhead_joint"]["value"]
+    row = next(x for x in lines if x.startswith("| feature-field overhead (joint / plain) |"))
+    assert f"{ov:.4g} x" in row and ("met" in row) == (ov <= 1.2)
