@@ -11,6 +11,8 @@ and the small-region clean-up of a mask shared by two streams is computed once. 
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,6 +82,21 @@ class SamRecords:
     stability_score: np.ndarray  # float32 [K]
     point_coords: np.ndarray  # float64 [K, 2] (x, y) in the image
     crop_boxes: np.ndarray  # int64 [K, 4] XYWH
+
+
+def mask_box(mask: np.ndarray) -> np.ndarray:
+    """XYXY box (inclusive max) of one [H, W] bool mask, [0, 0, 0, 0] when empty: segment-anything's
+    batched_mask_to_box for a single mask, without stacking every full-resolution mask into one tensor."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        return np.zeros(4, np.int64)
+    return np.array([cols[0], rows[0], cols[-1], rows[-1]], np.int64)
+
+
+def _cleanup_workers() -> int:
+    """Threads for SAM's small-region clean-up: OPENGAFF_CLEANUP_THREADS, else the CPU count (at most 16)."""
+    env = os.environ.get("OPENGAFF_CLEANUP_THREADS", "")
+    return max(1, int(env)) if env.isdigit() else min(16, os.cpu_count() or 1)
 
 
 def langsplat_size(width: int, height: int, resolution: int = -1) -> tuple[int, int]:
@@ -216,20 +233,30 @@ class SamSegmenter:
         pool.n += len(rles)
 
     def _postprocess(self, order: list[int], rles: list[dict],
-                     masks: dict[int, tuple[np.ndarray, bool]]) -> list[tuple[int, bool]]:
-        """SAM's postprocess_small_regions on one stream: (pool id, changed) of the masks kept, in NMS order."""
+                     masks: dict[int, tuple[np.ndarray, bool, np.ndarray]]) -> list[tuple[int, bool]]:
+        """SAM's postprocess_small_regions on one stream: (pool id, changed) of the masks kept, in NMS order.
+        `masks` caches pool id -> (cleaned mask, changed, its box) across streams."""
         st = self.settings
-        new = []
-        for i in order:
-            if i not in masks:
-                m = rle_to_mask(rles[i])
-                m, ch1 = remove_small_regions(m, st.min_mask_region_area, mode="holes")
-                m, ch2 = remove_small_regions(m, st.min_mask_region_area, mode="islands")
-                masks[i] = (m, ch1 or ch2)
-            new.append(masks[i])
-        stack = torch.as_tensor(np.stack([m for m, _ in new]))  # [K, H, W]
-        boxes = batched_mask_to_box(stack)  # [K, 4]
-        scores = torch.as_tensor([float(not ch) for _, ch in new])
+
+        def clean(i: int) -> tuple[np.ndarray, bool, np.ndarray]:
+            m = rle_to_mask(rles[i])
+            m, ch1 = remove_small_regions(m, st.min_mask_region_area, mode="holes")
+            m, ch2 = remove_small_regions(m, st.min_mask_region_area, mode="islands")
+            return m, ch1 or ch2, mask_box(m)
+
+        # per-mask cv2 connected components on full-resolution masks: the CPU-bound part of segmentation
+        # (13 s for 900 masks on the H100 machine's CPU, bench/preprocess `post`); cv2 releases the GIL, so
+        # threads run masks in parallel; each mask's result is the same function of its RLE, in the same order
+        todo = [i for i in dict.fromkeys(order) if i not in masks]
+        workers = min(len(todo), _cleanup_workers())
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as ex:
+                masks.update(zip(todo, ex.map(clean, todo)))
+        else:
+            masks.update((i, clean(i)) for i in todo)
+        new = [masks[i] for i in order]
+        boxes = torch.as_tensor(np.stack([b for _, _, b in new]).reshape(-1, 4))  # [K, 4] (no [K, H, W] stack)
+        scores = torch.as_tensor([float(not ch) for _, ch, _ in new])
         keep = batched_nms(boxes.float(), scores, torch.zeros(len(boxes)),
                            iou_threshold=max(st.box_nms_thresh, st.crop_nms_thresh))
         return [(order[int(j)], new[int(j)][1]) for j in keep]
@@ -260,7 +287,7 @@ class SamSegmenter:
             if st.min_mask_region_area > 0 and order:
                 kept = self._postprocess(order, pool.rles, cache)
                 ms = [cache[i][0] for i, _ in kept]
-                bx = [batched_mask_to_box(torch.as_tensor(cache[i][0])) if ch else boxes[i].cpu() for i, ch in kept]
+                bx = [torch.as_tensor(cache[i][2]) if ch else boxes[i].cpu() for i, ch in kept]
                 order = [i for i, _ in kept]
             else:
                 ms = [rle_to_mask(pool.rles[i]) for i in order]

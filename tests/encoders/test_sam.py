@@ -187,3 +187,19 @@ def test_langsplat_resize_rule():
     assert langsplat_resize(img).shape == (1080, 1440, 3)
     small = np.zeros((10, 20, 3), np.uint8)
     assert langsplat_resize(small) is small
+
+
+def test_mask_box_equals_segment_anything_batched_mask_to_box():
+    from segment_anything.utils.amg import batched_mask_to_box
+
+    from pipeline.encoders.sam import mask_box
+
+    rng = np.random.default_rng(5)
+    masks = [rng.random((37, 53)) < p for p in (0.0, 0.001, 0.01, 0.5, 1.0)]
+    blob = np.zeros((37, 53), bool)
+    blob[3:9, 40:52] = True
+    masks += [blob, np.eye(37, 53, dtype=bool)]
+    for m in masks:
+        ref = batched_mask_to_box(torch.as_tensor(m))
+        got = torch.as_tensor(mask_box(m))
+        assert got.dtype == ref.dtype and torch.equal(got, ref), (m.sum(), got, ref)
