@@ -3,8 +3,10 @@
 One Stage1Trainer over N random Gaussians in the frusta of the LERF-sized camera ring (988x731, SH degree 3,
 one view per step, the trainer's own init for scenes without sparse points). Densification is off so every mode
 sees the same N: steps [0, F) are the appearance-only phase, steps [F, 2F) the joint phase (field + semantic
-rasterization + L_LD), steps [2F, 3F) the joint phase with the field MLP on every Gaussian. The baseline is a minimal 3DGS loop on the same Gaussians: gsplat.rasterization
-(on CPU: our torch backend), the same 0.8 L1 + 0.2 D-SSIM loss, backward, one fused Adam per tensor.
+rasterization + L_LD) as `field_visible_only: auto` runs it on this device, steps [2F, 3F) the joint phase with
+the other choice (auto = the MLP on visible Gaussians on CPU, on every Gaussian on CUDA). The baseline is a
+minimal 3DGS loop on the same Gaussians: gsplat.rasterization (on CPU: our torch backend), the same
+0.8 L1 + 0.2 D-SSIM loss, backward, one fused Adam per tensor.
 Overhead = joint / plain. `--full` also times a full stage-1 run (30k iterations, densification) through
 bench/e2e's LERF-sized scene.
 
@@ -118,8 +120,11 @@ def main(argv: list[str] | None = None) -> dict:
     init = {k: v.detach().cpu().clone() for k, v in tr.params.items()}  # the plain loop starts from the same scene
     step = iter(range(cfg.iterations))
     modes = {}
-    for key in ("appearance", "joint", "joint_allfield"):  # steps [0, phase), [phase, 2 phase), [2 phase, 3 phase)
-        tr.cfg = dataclasses.replace(cfg, field_visible_only=key != "joint_allfield")
+    default = "always" if dev.type == "cpu" else "never"  # what field_visible_only: auto does on this device
+    other = {"always": "never", "never": "always"}[default]
+    vis = {"appearance": default, "joint": default, "joint_alt": other}
+    for key in ("appearance", "joint", "joint_alt"):  # steps [0, phase), [phase, 2 phase), [2 phase, 3 phase)
+        tr.cfg = dataclasses.replace(cfg, field_visible_only=vis[key])
         with peak_memory(dev) as mem:
             t = time_fn(lambda: tr.train_step(next(step)), dev, warmup=warmup, iters=iters, repeats=repeats)
         modes[key] = (t, mem["gb"])
@@ -134,18 +139,20 @@ def main(argv: list[str] | None = None) -> dict:
     modes["plain"] = (t, mem["gb"])
     if n_prof:
         profiles["plain"] = profile_fn(plain, dev, steps=n_prof)
+    field_on = {"always": "on the Gaussians the view can draw", "never": "on every Gaussian"}
     names = {"plain": "plain 3DGS step (" + ("gsplat" if dev.type == "cuda" else "torch backend") + ")",
-             "appearance": "stage 1, appearance-only phase", "joint": "stage 1, with the feature field",
-             "joint_allfield": "stage 1, with the feature field on every Gaussian (field_visible_only: false)"}
+             "appearance": "stage 1, appearance-only phase",
+             "joint": f"stage 1, with the feature field (default here: MLP {field_on[default]})",
+             "joint_alt": f"stage 1, with the feature field, MLP {field_on[other]} (field_visible_only: {other})"}
     plain_ms = modes["plain"][0].median
-    for key in ("plain", "appearance", "joint", "joint_allfield"):
+    for key in ("plain", "appearance", "joint", "joint_alt"):
         t, gb = modes[key]
         rep.add(f"{key}_ms", f"{names[key]}: ms/iteration", t.median, "ms", extra=t.as_dict())
         rep.add(f"{key}_peak_gb", f"{names[key]}: peak GPU memory", gb, "GB", TARGET_PEAK)
     rep.add("overhead_joint", "feature-field overhead (joint / plain)", modes["joint"][0].median / plain_ms, "x",
             TARGET_OVERHEAD)
-    rep.add("overhead_joint_allfield", "overhead with the field on every Gaussian",
-            modes["joint_allfield"][0].median / plain_ms, "x")
+    rep.add("overhead_joint_alt", f"overhead with the field MLP {field_on[other]}",
+            modes["joint_alt"][0].median / plain_ms, "x")
     rep.add("overhead_appearance", "appearance phase / plain", modes["appearance"][0].median / plain_ms, "x")
     if profiles:
         rep.config["profiles"] = profiles

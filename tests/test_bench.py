@@ -82,9 +82,17 @@ def test_e2e_smoke_caches_the_scene(tmp_path):
     r = doc["results"]
     assert r["total_wall_s"]["value"] == pytest.approx(r["stage1_wall_s"]["value"] + r["stage2_wall_s"]["value"])
     assert (tmp_path / "e2e" / "data" / "artifacts" / "smoke" / "stage2.zarr").is_dir()
+    prep = {f"prep_{m}_s" for m in ("synth", *e2e.PREP)}
     again = e2e.main(args + ["--stages", "stage2"])
     assert again["config"]["times"]["synth_s"] is None  # ... then reused
-    assert set(again["results"]) == {"stage2_wall_s", "stage2_peak_gb", "total_wall_s", "peak_gb"}
+    assert set(again["results"]) == {"stage2_wall_s", "stage2_peak_gb", "total_wall_s", "peak_gb"} | prep
+    assert all(again["config"]["times"][f"{m}_s"] > 0 for m in e2e.PREP)  # the preprocessing ran again ...
+    only_prep = e2e.main(args + ["--stages", "", "--reuse-prep"])  # ... and is kept when asked to
+    assert set(only_prep["results"]) == prep
+    assert all(only_prep["config"]["times"][f"{m}_s"] is None for m in ("synth", *e2e.PREP))
+    (tmp_path / "e2e" / "prep.json").write_text("{}")  # another scene/params: not reused
+    redo = e2e.main(args + ["--stages", "", "--reuse-prep"])["config"]["times"]
+    assert all(redo[f"{m}_s"] > 0 for m in e2e.PREP)
 
 
 def test_timing_and_json_helpers():

@@ -69,9 +69,10 @@ class Stage1Config:
     levels: tuple[str, ...] = ("s", "m", "l")
     ld_dim: int = 16
     field_bf16: bool = True  # bf16 autocast for the field MLP on CUDA (ignored on CPU, which stays fp32)
-    # the field MLP only on Gaussians the step's views can draw (render.footprint_mask): the same maps, less work;
-    # False runs it on every Gaussian (the obvious path; bench/stage1.py times both)
-    field_visible_only: bool = True
+    # the field MLP only on Gaussians the step's views can draw (render.footprint_mask): the same maps, less work,
+    # but a host sync and gathers. "auto" = on CPU only: measured (bench/stage1.py, 1M Gaussians, 988x731) it
+    # saves ~20% of a joint step on the CPU and costs 0.9 ms (+4%) on an H100, where the bf16 MLP is cheap
+    field_visible_only: Literal["auto", "always", "never"] = "auto"
     # ablation switches (paper §4); the defaults are the full method
     # "contrastive" (w/o LD supervision): supervised-contrastive loss over SAM mask ids on the rendered LD map
     # instead of L_LD against the PCA codes (pipeline.losses.mask_contrastive_loss), weighted by lambda_ld
@@ -148,10 +149,12 @@ class Stage1Config:
             bad("random_init_depth", "must be (near, far) with 0 < near < far")
         if self.ld_supervision not in ("ld", "contrastive"):
             bad("ld_supervision", "must be 'ld' or 'contrastive'")
+        if self.field_visible_only not in ("auto", "always", "never"):
+            bad("field_visible_only", "must be 'auto', 'always' or 'never'")
         if self.feature_source not in ("field", "per_gaussian"):
             bad("feature_source", "must be 'field' or 'per_gaussian'")
         for name in ("absgrad", "revised_opacity", "fix_opacity_reset", "field_bf16", "frozen_points",
-                     "semantic_opacity", "field_visible_only"):
+                     "semantic_opacity"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a boolean")
         return self

@@ -155,7 +155,12 @@ class Stage1Trainer:
         return render_ld(self.params, self.field, self.Ks[cams], self.w2c[cams], self.W, self.H, level,
                          near_plane=self.cfg.near_plane, far_plane=self.cfg.far_plane, backend=self.backend,
                          bf16=self.cfg.field_bf16, semantic_opacity=self.cfg.semantic_opacity,
-                         visible_only=self.cfg.field_visible_only)  # [C, H, W, d]
+                         visible_only=self.field_visible_only)  # [C, H, W, d]
+
+    @property
+    def field_visible_only(self) -> bool:
+        v = self.cfg.field_visible_only
+        return v == "always" or (v == "auto" and self.device.type == "cpu")
 
     def ld_target(self, cams: torch.Tensor, level: int) -> tuple[torch.Tensor, torch.Tensor]:
         idx = self.ld_index[cams, level].long()  # [C, H, W]

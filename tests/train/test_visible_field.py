@@ -68,7 +68,11 @@ def _check(device: str, backend: str, n: int) -> None:
     torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-6)
     assert g_fast.keys() == g_slow.keys()
     for k in g_slow:
-        torch.testing.assert_close(g_fast[k], g_slow[k], rtol=1e-4, atol=1e-6, msg=lambda m: f"{k}: {m}")
+        if device == "cpu":  # same summation order for every weight gradient: equal to rounding
+            torch.testing.assert_close(g_fast[k], g_slow[k], rtol=1e-4, atol=1e-6, msg=lambda m: f"{k}: {m}")
+        else:  # CUDA sums N vs n_vis rows in other orders (GEMM tiling, gsplat's atomics): relative L2
+            rel = float((g_fast[k] - g_slow[k]).norm() / g_slow[k].norm().clamp_min(1e-30))
+            assert rel < 1e-3, (k, rel)
 
 
 def test_visible_only_field_equals_full_field_cpu():
