@@ -34,6 +34,7 @@ from pipeline.models.field import GaussianFeatureField
 from pipeline.query import (Selection3DConfig, gaussian_relevancy, language_features, relevancy_maps,
                             render_selection_mask, select_gaussians)
 from pipeline.train.stage1 import gaussian_ld_features, render_ld
+from pipeline.train.stage1_eval import render_features
 from pipeline.train.stage2 import Stage2Config, Stage2Data, Stage2Level, train_stage2
 
 D, D_LD, N_CODES, LEVELS = 512, 16, 64, ("s", "m", "l")
@@ -112,21 +113,31 @@ def main(argv: list[str] | None = None) -> dict:
     neg = torch.from_numpy(unit(rng, 4, D)).to(dev)  # [4, 512] stand-ins for object/things/stuff/texture
     Kv, vm = torch.from_numpy(K[:1]).to(dev), torch.from_numpy(w2c[:1]).to(dev)
 
-    def ld() -> torch.Tensor:  # [H, W, d], level 0
+    def ld() -> torch.Tensor:  # [H, W, d], level 0, the field MLP run for this frame
         return render_ld(g, field, Kv, vm, W, H, 0)[0]
+
+    with torch.no_grad():
+        m0 = gaussian_ld_features(g, field)[:, 0].contiguous()  # [N, d] once per scene, as the query stage does
+
+    def ld_cached() -> torch.Tensor:  # [H, W, d]: the query stage's per-frame work
+        return render_features(g, m0, Kv, vm, W, H)[0]
 
     timed = {
         "ld_render": ("LD render (field MLP over N + 16-ch raster)", ld),
         "lang512": ("LD render + attention -> unit 512-D map", lambda: language_features(ld(), mods[0])),
         "relevancy2d": (f"LD render + fast relevancy, Q={args.queries}",
                         lambda: relevancy_maps(ld()[None], mods[:1], pos, neg)),
+        "ld_cached": ("LD render of the cached codes m_i (16-ch raster only)", ld_cached),
+        "lang512_cached": ("cached codes: LD render + attention -> unit 512-D map",
+                           lambda: language_features(ld_cached(), mods[0])),
     }
     with torch.no_grad(), peak_memory(dev) as mem:
         for key, (what, fn) in timed.items():
             t = time_fn(fn, dev, warmup=warm, iters=iters, repeats=reps)
             rep.add(f"{key}_ms", what, t.median, "ms", extra=t.as_dict())
-            if key != "ld_render":
-                rep.add(f"{key}_fps", what, 1e3 / t.median, "fps", ">= 200 fps" if key == "lang512" else "")
+            if key not in ("ld_render", "ld_cached"):
+                rep.add(f"{key}_fps", what, 1e3 / t.median, "fps",
+                        ">= 200 fps" if key in ("lang512", "lang512_cached") else "")
         out = language_features(ld(), mods[0])  # [H, W, 512]
         norms = out.reshape(-1, D)[:: max(1, H * W // 64)].float().norm(dim=-1)  # a sample of pixels
         assert out.shape == (H, W, D) and torch.allclose(norms, torch.ones_like(norms), atol=1e-2)

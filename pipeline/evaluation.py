@@ -25,7 +25,8 @@ from pipeline.query import (Selection3DConfig, classify_gaussians, gaussian_rele
                             render_selection_mask, select_gaussians)
 from pipeline.relevance import NEGATIVES
 from pipeline.scene import scale_K
-from pipeline.train.stage1 import gaussian_ld_features, render_ld, render_rgb
+from pipeline.train.stage1 import gaussian_ld_features, render_rgb
+from pipeline.train.stage1_eval import render_features
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,8 @@ def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray,
     """2D relevancy (per level) and the 3D selection rendered to a mask, for every (frame, category)."""
     g = model.gaussians
     neg = torch.as_tensor(text.encode_text(list(cfg.negatives)), device=device)  # [J, D]
+    # m_i depends on the (frozen) Gaussians only: computed once, every frame rasterizes these codes (the same
+    # LD maps as render_ld, which would rerun the field MLP per frame and level)
     m = gaussian_ld_features(g, model.field).permute(1, 0, 2).contiguous()  # [L, N, d]
     scales, opac = torch.exp(g["scales"]), torch.sigmoid(g["opacities"])
     L = len(decoders)
@@ -111,7 +114,7 @@ def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray,
             cats = [c.category for c in fr.labels.categories]
             pos = torch.as_tensor(text.encode_text(cats), device=device)  # [Q, D]
             rgb, _ = render_rgb(g, Kv, vm, W, H)
-            ld = torch.stack([render_ld(g, model.field, Kv, vm, W, H, li)[0] for li in range(L)])  # [L, H, W, d]
+            ld = torch.stack([render_features(g, m[li], Kv, vm, W, H)[0] for li in range(L)])  # [L, H, W, d]
             rel2d = relevancy_maps(ld, decoders, pos, neg, cfg.temperature)  # [L, Q, H, W]
             rel3d = gaussian_relevancy(m, decoders, pos, neg, cfg.temperature)  # [L, N, Q]
             sel = select_gaussians(rel3d, cfg.selection, opac)

@@ -18,7 +18,8 @@ from pipeline.models.ply import write_gaussian_ply
 from pipeline.query import gaussian_relevancy, relevancy_maps, render_selection_mask, select_gaussians
 from pipeline.schemas import VIEWS
 from pipeline.store import open_store
-from pipeline.train.stage1 import gaussian_ld_features, render_ld, render_rgb
+from pipeline.train.stage1 import gaussian_ld_features, render_rgb
+from pipeline.train.stage1_eval import render_features
 from pipeline.trained import load_decoders, load_stage1
 
 NAME = "ask"
@@ -54,9 +55,9 @@ def ask(ctx: StageContext, text: str, view: str | None, out: Path | None) -> Non
     vm = torch.as_tensor(views["w2c"][v:v + 1], device=device)
     with torch.no_grad():
         rgb = (render_rgb(g, K, vm, W, H)[0][0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
-        ld = torch.stack([render_ld(g, model.field, K, vm, W, H, li)[0] for li in range(len(levels))])
+        m = gaussian_ld_features(g, model.field).permute(1, 0, 2).contiguous()  # [L, N, d] once, as the query
+        ld = torch.stack([render_features(g, m[li], K, vm, W, H)[0] for li in range(len(levels))])  # [L, H, W, d]
         rel2d = relevancy_maps(ld, decoders, pos, neg, cfg.temperature)[:, 0]  # [L, H, W]
-        m = gaussian_ld_features(g, model.field).permute(1, 0, 2).contiguous()  # [L, N, d]
         opac = torch.sigmoid(g["opacities"])
         sel = select_gaussians(gaussian_relevancy(m, decoders, pos, neg, cfg.temperature), cfg.selection, opac)
         chosen = sel.selected[0]
