@@ -244,16 +244,23 @@ class ParityReport(Report):
 
 
 # ------------------------------------------------------------------------------------------ running
-def prepare_root(root: Path, params: dict, scene: str, smoke: bool) -> None:
-    """params.yaml and dvc.yaml into the fresh root; in --smoke, params.yaml with SMOKE_PROFILE applied."""
+def prepare_root(root: Path, params: dict, scene: str, smoke: bool, seed: int | None = None) -> None:
+    """params.yaml and dvc.yaml into the fresh root; in --smoke, params.yaml with SMOKE_PROFILE applied; with
+    `seed`, base.seed (and the profile's, if it sets one) replaced -- a run of another seed measures the
+    run-to-run spread the tolerances must allow for."""
     root.mkdir(parents=True, exist_ok=True)
     shutil.copy2(ROOT / "dvc.yaml", root / "dvc.yaml")
-    if not smoke:
+    if not smoke and seed is None:
         shutil.copy2(ROOT / "params.yaml", root / "params.yaml")
         return
     prof = params["profiles"][params["scenes"][scene]]
-    for ns, over in SMOKE_PROFILE.items():
-        prof[ns] = {**(prof.get(ns) or {}), **over}
+    if smoke:
+        for ns, over in SMOKE_PROFILE.items():
+            prof[ns] = {**(prof.get(ns) or {}), **over}
+    if seed is not None:
+        params["base"]["seed"] = int(seed)
+        if "seed" in (prof.get("base") or {}):
+            prof["base"]["seed"] = int(seed)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
 
 
@@ -277,6 +284,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for parity.json and the log")
     p.add_argument("--stages", default=None, help="comma-separated subset of dvc.yaml's stages (run in dvc.yaml "
                    "order; default all)")
+    p.add_argument("--seed", type=int, default=None, help="replace base.seed (the reference used params.yaml's): "
+                   "measures the seed-to-seed spread the tolerances must cover")
     p.add_argument("--smoke", action="store_true", help="a few iterations per trained stage (CPU, ~1 min); "
                    "checks that every metric is produced, not its value")
     args = p.parse_args(argv)
@@ -300,7 +309,7 @@ def main(argv: list[str] | None = None) -> dict:
         root = args.root.resolve()
         if root.exists() and any(root.iterdir()) and not args.stages:
             raise SystemExit(f"parity: --root {root} is not empty (a full run needs a fresh root)")
-    prepare_root(root, params, args.scene, args.smoke)
+    prepare_root(root, params, args.scene, args.smoke, args.seed)
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"].get("scripts", {})
 
     from pipeline.cli import _configure_threads
@@ -312,6 +321,7 @@ def main(argv: list[str] | None = None) -> dict:
     device = resolve_device(pf.base(pf.profile_of(args.scene)).device)  # what the stages will use
     rep = ParityReport("parity", device, argv, {
         "scene": args.scene, "profile": params["scenes"][args.scene], "smoke": args.smoke, "root": str(root),
+        "seed": args.seed,
         "commands": [c.cmd for c in cmds], "skipped_stages": skipped,
         "tolerances": dict(TOLERANCES), "OPENGAFF_THREADS": os.environ.get("OPENGAFF_THREADS")})
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),

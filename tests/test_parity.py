@@ -190,3 +190,14 @@ def test_full_run_needs_an_empty_root(tmp_path):
     (tmp_path / "stale").write_text("x")
     with pytest.raises(SystemExit, match="not empty"):
         parity.main(["--root", str(tmp_path), "--out", str(tmp_path / "out")])
+
+
+def test_seed_override_rewrites_only_the_seed(tmp_path):
+    params = yaml.safe_load((parity.ROOT / "params.yaml").read_text())
+    parity.prepare_root(tmp_path / "a", yaml.safe_load((parity.ROOT / "params.yaml").read_text()), "demo", False, 7)
+    got = yaml.safe_load((tmp_path / "a" / "params.yaml").read_text())
+    assert got["base"]["seed"] == 7 and params["base"]["seed"] != 7
+    got["base"]["seed"] = params["base"]["seed"]
+    assert got == params  # nothing else changed
+    parity.prepare_root(tmp_path / "b", params, "demo", False)  # no seed: the file itself
+    assert (tmp_path / "b" / "params.yaml").read_bytes() == (parity.ROOT / "params.yaml").read_bytes()
