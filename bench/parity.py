@@ -11,10 +11,18 @@ compared with the same file in the repo (the CPU run of record, `dvc repro` on C
 
 Tolerances (absolute, |this run - reference| <= tol; a key missing from this run or not finite fails):
 
-    psnr                  1.0 dB
-    ssim                  0.03
+    psnr                  2.0 dB
+    ssim                  0.04
     ld_cos*               0.03
-    miou, accuracy, loc_acc, acc_25, acc_50, macc, oacc    0.10
+    acc_25                0.25
+    acc_50                0.30
+    miou, accuracy, loc_acc, macc, oacc    0.10
+
+Why these: a backend may not differ from the CPU run by more than the CPU run differs from itself under another
+seed. Measured on the demo scene on CPU, seeds 0, 1, 2 (`--seed`, bench/results/2026-12-13-cpu-seed-spread/), the
+largest pairwise differences were: psnr 1.48 dB, ssim 0.024, ld_cos* 0.0065, 2D mIoU 0.015, loc_acc 0.042, 3D
+mIoU 0.060, acc_25 0.17, acc_50 0.21 (24 queries: steps of 1/24), points mIoU 0.039, mAcc 0.049, oAcc 0.015. Each
+tolerance is about 1.4x its spread, or 0.10 where that is larger.
 
 `per_class` subtrees and counts (n_views, n_pairs, n_valid, n_hits, level_counts, ...) are not compared;
 n_gaussians is reported as information. A number with no stated tolerance is listed but not judged. The exit
@@ -57,9 +65,9 @@ import yaml
 from bench.common import DEFAULT_OUT, ROOT, Report
 
 # leaf-name pattern -> absolute tolerance (first match wins)
-TOLERANCES: tuple[tuple[str, float], ...] = (
-    ("psnr", 1.0), ("ssim", 0.03), ("ld_cos*", 0.03),
-    *((k, 0.10) for k in ("miou", "accuracy", "loc_acc", "acc_25", "acc_50", "macc", "oacc")),
+TOLERANCES: tuple[tuple[str, float], ...] = (  # from the measured seed-to-seed spread (module docstring)
+    ("psnr", 2.0), ("ssim", 0.04), ("ld_cos*", 0.03), ("acc_25", 0.25), ("acc_50", 0.30),
+    *((k, 0.10) for k in ("miou", "accuracy", "loc_acc", "macc", "oacc")),
 )
 INFO = ("n_gaussians",)  # reported, not judged (densification may legitimately differ)
 # the scene profile's overrides in --smoke: a few iterations of every trained stage

@@ -90,15 +90,15 @@ def test_identical_documents_pass_and_only_scores_are_compared():
 
 
 def test_within_tolerance_passes():
-    res = _with(psnr=23.9, ssim=0.80, ld_cos_s=0.935, lerf2d__miou=0.51, points__scene__oacc=0.86)
+    res = _with(psnr=24.9, ssim=0.785, ld_cos_s=0.935, lerf2d__miou=0.51, points__scene__oacc=0.86)
     rows = _rows(res)
     assert all(r.ok is not False for r in rows.values()), [r for r in rows.values() if r.ok is False]
-    assert rows["psnr"].tol == 1.0 and rows["ssim"].tol == 0.03 and rows["ld_cos_s"].tol == 0.03
+    assert rows["psnr"].tol == 2.0 and rows["ssim"].tol == 0.04 and rows["ld_cos_s"].tol == 0.03
     assert rows["lerf2d.miou"].tol == rows["points.scene.oacc"].tol == 0.10
-    assert rows["psnr"].diff == pytest.approx(0.95)
+    assert rows["psnr"].diff == pytest.approx(1.95)
 
 
-@pytest.mark.parametrize("key, value", [("psnr", 21.9), ("psnr", 24.0), ("ssim", 0.785), ("ld_cos", 0.92),
+@pytest.mark.parametrize("key, value", [("psnr", 20.9), ("psnr", 25.0), ("ssim", 0.775), ("ld_cos", 0.92),
                                         ("lerf2d__loc_acc", 0.30), ("points__scene__macc", 0.92)])
 def test_out_of_tolerance_fails(key, value):
     rows = _rows(_with(**{key: value}))
@@ -147,16 +147,16 @@ def test_presence_only_mode_for_smoke_runs():
 
 
 def test_tolerances_match_the_stated_ones():
-    want = {"psnr": 1.0, "ssim": 0.03, "ld_cos": 0.03, "ld_cos_default": 0.03, "miou": 0.10, "accuracy": 0.10,
-            "loc_acc": 0.10, "acc_25": 0.10, "acc_50": 0.10, "macc": 0.10, "oacc": 0.10}
+    want = {"psnr": 2.0, "ssim": 0.04, "ld_cos": 0.03, "ld_cos_default": 0.03, "miou": 0.10, "accuracy": 0.10,
+            "loc_acc": 0.10, "acc_25": 0.25, "acc_50": 0.30, "macc": 0.10, "oacc": 0.10}
     assert {k: parity.tolerance(f"x.{k}") for k in want} == want
     assert parity.tolerance("points.scannet19.per_class.bed.iou") == "ignore"
-    assert all(f"{k}" in parity.__doc__ for k in ("psnr", "ssim", "ld_cos*", "acc_25", "oacc", "1.0 dB", "0.10"))
+    assert all(f"{k}" in parity.__doc__ for k in ("psnr", "ssim", "ld_cos*", "acc_25", "oacc", "2.0 dB", "0.30"))
 
 
 def test_table_marks_failures():
     table = parity.parity_table(parity.compare(REF, _with(psnr=20.0)))
-    assert "| psnr | 22.95 | 20 | 2.95 | 1 | **FAIL** |" in table
+    assert "| psnr | 22.95 | 20 | 2.95 | 2 | **FAIL** |" in table
 
 
 # ------------------------------------------------------------------------------------------ running
