@@ -250,6 +250,7 @@ class _Iteration:
                  gen: torch.Generator, n_pixels: int, lam: float, use_graph: bool, warmup: int = 3):
         self.module, self.opt, self.ld, self.row, self.feats, self.gen = module, opt, ld, row, feats, gen
         self.B, self.lam, self.warmup = n_pixels, lam, warmup
+        self.feat_norm = feats.norm(dim=1)  # [R] |L| of every feature row, once (rows are fixed targets)
         self.stats = torch.zeros(5, dtype=torch.float64, device=ld.device)  # [cos l1 ent loss cosval]
         self.graph: torch.cuda.CUDAGraph | None = None
         self.use_graph = use_graph and ld.device.type == "cuda"
@@ -259,8 +260,9 @@ class _Iteration:
     def _body(self) -> None:
         idx = torch.randint(self.ld.shape[0], (self.B,), generator=self.gen, device=self.ld.device)  # [B]
         m = self.ld[idx].float()                                                        # [B, d]
-        target = self.feats[self.row[idx].long()]                                       # [B, D]
-        one_minus_cos, l1, ent, _ = _losses(self.module, m, target)
+        rows = self.row[idx].long()                                                     # [B]
+        target = self.feats[rows]                                                       # [B, D]
+        one_minus_cos, l1, ent, _ = _losses_fast(self.module, m, target, self.feat_norm[rows])
         loss = one_minus_cos + l1 + self.lam * ent
         loss.backward()
         self.opt.step()
@@ -306,12 +308,32 @@ def _save_atomic(obj: dict, path: Path) -> None:
 
 
 def _losses(module: Decoder, m: Tensor, target: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """Per-batch terms (1 - cos) mean, L1 mean over channels, entropy; and A."""
+    """Per-batch terms (1 - cos) mean, L1 mean over channels, entropy; and A. The obvious reference of
+    `_losses_fast`."""
     pred, attn = module(m)                                                          # [B, D], [B, Nc]
     one_minus_cos = 1.0 - F.cosine_similarity(pred, target, dim=-1).mean()
     l1 = (pred - target).abs().mean()
     ent = attention_entropy(attn) if attn is not None else pred.new_zeros(())
     return one_minus_cos, l1, ent, attn
+
+
+def _losses_fast(module: Decoder, m: Tensor, target: Tensor, target_norm: Tensor
+                 ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """`_losses` with fewer passes over the [B, D] tensors, which bound a CUDA-graphed iteration (profile in
+    BENCHMARKS.md): |L_hat|^2 = A G A^T from the [Nc, Nc] Gram matrix of V instead of a norm over D, |L| from the
+    precomputed row norms (target_norm [B]), so the cosine costs one [B, D] dot product; the same eps rule as
+    F.cosine_similarity (x.y / sqrt(max(|x|^2 |y|^2, eps^2)), eps = 1e-8)."""
+    if not isinstance(module, CodebookAttention):
+        return _losses(module, m, target)
+    attn = module.attention(m)                                                      # [B, Nc]
+    values = module.values()                                                        # [Nc, D]
+    pred = attn @ values                                                            # [B, D]
+    n2 = ((attn @ (values @ values.T)) * attn).sum(dim=-1)                          # [B] = |L_hat|^2
+    dot = torch.linalg.vecdot(pred, target)                                         # [B]
+    cos = dot * torch.rsqrt(torch.clamp_min(n2 * target_norm.square(), 1e-16))      # [B]
+    one_minus_cos = 1.0 - cos.mean()
+    l1 = F.l1_loss(pred, target)
+    return one_minus_cos, l1, attention_entropy(attn), attn
 
 
 def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarray, cfg: Stage2Config,

@@ -180,3 +180,30 @@ def test_cuda_graph_iterations_equal_eager_and_resume(tmp_path):
     np.testing.assert_allclose(resumed.curves.loss, graph.curves.loss, rtol=1e-5, atol=1e-6)
     for k, v in graph.state.arrays.items():
         np.testing.assert_allclose(resumed.state.arrays[k], v, rtol=1e-4, atol=1e-5, err_msg=k)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-5])
+def test_fast_losses_equal_the_reference_with_gradients(scale):
+    """_losses_fast (|L_hat| from A G A^T, |L| precomputed) against _losses, values and every parameter's grad;
+    scale=1e-5 shrinks the targets to exercise the eps rule's neighbourhood."""
+    from pipeline.models.attention import CodebookAttention
+    from pipeline.train.stage2 import _losses, _losses_fast
+
+    torch.manual_seed(0)
+    mod = CodebookAttention(16, 64, 8, 32, seed=3).double()
+    m = torch.randn(300, 16, dtype=torch.float64)
+    target = torch.nn.functional.normalize(torch.randn(300, 64, dtype=torch.float64), dim=-1) * scale
+    out = {}
+    for name, fn in (("ref", lambda: _losses(mod, m, target)),
+                     ("fast", lambda: _losses_fast(mod, m, target, target.norm(dim=1)))):
+        mod.zero_grad()
+        omc, l1, ent, attn = fn()
+        (omc + l1 + 0.001 * ent).backward()
+        out[name] = ([omc.detach(), l1.detach(), ent.detach(), attn.detach()],
+                     {k: p.grad.clone() for k, p in mod.named_parameters()})
+    for a, b in zip(out["fast"][0], out["ref"][0]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert out["ref"][1].keys() == out["fast"][1].keys()
+    for k, g in out["ref"][1].items():
+        assert float(g.abs().max()) > 0, k
+        torch.testing.assert_close(out["fast"][1][k], g, rtol=1e-8, atol=1e-12, msg=lambda s: f"{k}: {s}")
