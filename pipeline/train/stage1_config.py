@@ -70,8 +70,9 @@ class Stage1Config:
     ld_dim: int = 16
     field_bf16: bool = True  # bf16 autocast for the field MLP on CUDA (ignored on CPU, which stays fp32)
     # the field MLP only on Gaussians the step's views can draw (render.footprint_mask): the same maps, less work,
-    # but a host sync and gathers. "auto" = on CPU only: measured (bench/stage1.py, 1M Gaussians, 988x731) it
-    # saves ~20% of a joint step on the CPU and costs 0.9 ms (+4%) on an H100, where the bf16 MLP is cheap
+    # but a host sync and gathers. "auto" = on CPU only: measured with bench/stage1.py it saves ~20% of a joint
+    # step on the CPU (smoke sizes: 77 vs 97 ms) and costs 0.9 ms (+4%) on an H100 at 1M Gaussians, 988x731,
+    # where the bf16 MLP is cheap
     field_visible_only: Literal["auto", "always", "never"] = "auto"
     # ablation switches (paper §4); the defaults are the full method
     # "contrastive" (w/o LD supervision): supervised-contrastive loss over SAM mask ids on the rendered LD map
