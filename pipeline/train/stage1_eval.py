@@ -76,13 +76,17 @@ def ld_features_of(gaussians: Mapping[str, Tensor], field: GaussianFeatureField 
 def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures, Ks: Tensor,
               w2c: Tensor, width: int, height: int, level: int, *, near_plane: float = 0.01,
               far_plane: float = 1e10, backend: str = "auto", bf16: bool = False,
-              semantic_opacity: bool = True, visible_only: bool = True) -> Tensor:
+              semantic_opacity: bool = True, visible_only: bool | None = None) -> Tensor:
     """The rendered LD map M_hat of one level (index into the trained levels) for C views -> [C, H, W, d].
 
     semantic_opacity=False rasterizes with the appearance opacity (only the training of that ablation needs it:
     its stored sem_opacities are a copy of the opacities). Gradients flow if the caller has them enabled (wrap
     in torch.no_grad() for inference). visible_only=True evaluates the field on `footprint_mask`'s Gaussians
-    only (the same map; visible_only=False is the slow, obvious path the tests compare it with)."""
+    only (the same map; visible_only=False is the obvious path the tests compare it with); None = on CPU only,
+    where it pays (on CUDA the sync and gathers cost more than the bf16 MLP saves; Stage1Config.field_visible_only).
+    """
+    if visible_only is None:
+        visible_only = gaussians["means"].device.type == "cpu"
     g = gaussians
     if isinstance(field, PerGaussianFeatures) or not visible_only:
         m = ld_features_of(g, field, level, bf16)  # [N, d]

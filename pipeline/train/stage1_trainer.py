@@ -158,9 +158,9 @@ class Stage1Trainer:
                          visible_only=self.field_visible_only)  # [C, H, W, d]
 
     @property
-    def field_visible_only(self) -> bool:
-        v = self.cfg.field_visible_only
-        return v == "always" or (v == "auto" and self.device.type == "cpu")
+    def field_visible_only(self) -> bool | None:
+        """render_ld's visible_only: None (auto, by device), or the configured choice."""
+        return {"auto": None, "always": True, "never": False}[self.cfg.field_visible_only]
 
     def ld_target(self, cams: torch.Tensor, level: int) -> tuple[torch.Tensor, torch.Tensor]:
         idx = self.ld_index[cams, level].long()  # [C, H, W]
