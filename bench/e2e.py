@@ -135,10 +135,10 @@ def main(argv: list[str] | None = None) -> dict:
         peak = max(peak, gb or 0.0)
         rep.add(f"{s}_wall_s", f"{s} wall time", secs, "s", TARGETS.get(s, ""))
         rep.add(f"{s}_peak_gb", f"{s} peak GPU memory", gb, "GB", TARGETS["peak"])
-    for k, secs in prep["times"].items():
-        rep.add(f"prep_{k}", f"preprocessing: {k[:-2]} wall time (not a target)", secs, "s",
-                note="" if secs is not None else "cached from an earlier run")
-    if stages:
+    for k, secs in prep["times"].items():  # reused steps (None) were timed by the run that made them
+        if secs is not None:
+            rep.add(f"prep_{k}", f"preprocessing: {k[:-2]} wall time (not a target)", secs, "s")
+    if len(stages) > 1:
         rep.add("total_wall_s", " + ".join(stages) + " wall time", total, "s", TARGETS["total"])
         rep.add("peak_gb", "peak GPU memory over the stages", peak if device.type == "cuda" else None, "GB",
                 TARGETS["peak"])

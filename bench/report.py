@@ -60,7 +60,12 @@ def main(argv: list[str] | None = None) -> str:
     paths = [Path(a) for a in (argv if argv is not None else sys.argv[1:])]
     if not paths:
         raise SystemExit("usage: python -m bench.report FILE.json [...]")
-    text = table([json.loads(p.read_text()) for p in paths])
+    docs = [json.loads(p.read_text()) for p in paths]
+    for p, d in zip(paths, docs):
+        if not isinstance(d.get("results"), dict):
+            print(f"report: {p}: no results table (bench/parity.py writes its own comparison); skipped",
+                  file=sys.stderr)
+    text = table([d for d in docs if isinstance(d.get("results"), dict)])
     print(text)
     return text
 

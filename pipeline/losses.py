@@ -5,6 +5,11 @@ range 1), per-pixel SSIM averaged over pixels and channels.
   padding="same": 3DGS's training loss (zero padding of window//2, every pixel counted);
   padding="valid": only windows fully inside the image (what torchmetrics/skimage report) -- used for metrics.
 All functions return 0-d tensors and never sync with the host.
+
+SSIM as a metric (`ssim_metric`) is computed in float64: the variances come from E[x^2] - mu^2, and on CUDA
+cuDNN may run float32 convolutions in TF32 (PyTorch's default), whose ~5e-4 relative error in E[x^2] is of the
+order of C2 = 9e-4 in flat regions. In float32 on the H100 the LERF-sized synthetic scene's eval SSIM came out as
+1.008 (bench/results/2026-12-13b-h100/gpu_run_2_stage1.log), which SSIM can never be.
 """
 
 from __future__ import annotations
@@ -55,6 +60,11 @@ def ssim_map(pred: torch.Tensor, target: torch.Tensor, window_size: int = 11, si
 def ssim(pred: torch.Tensor, target: torch.Tensor, padding: Padding = "same") -> torch.Tensor:
     """Mean SSIM (1 for identical images)."""
     return ssim_map(pred, target, padding=padding).mean()
+
+
+def ssim_metric(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM over "valid" windows, in float64 (see the module docstring: float32 statistics can exceed 1)."""
+    return ssim(pred.double(), target.double(), padding="valid")
 
 
 def photometric_loss(pred: torch.Tensor, target: torch.Tensor, ssim_lambda: float = 0.2) -> torch.Tensor:

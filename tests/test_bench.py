@@ -82,13 +82,13 @@ def test_e2e_smoke_caches_the_scene(tmp_path):
     r = doc["results"]
     assert r["total_wall_s"]["value"] == pytest.approx(r["stage1_wall_s"]["value"] + r["stage2_wall_s"]["value"])
     assert (tmp_path / "e2e" / "data" / "artifacts" / "smoke" / "stage2.zarr").is_dir()
-    prep = {f"prep_{m}_s" for m in ("synth", *e2e.PREP)}
+    prep = {f"prep_{m}_s" for m in e2e.PREP}  # synth is reused from here on: a row only when it ran
     again = e2e.main(args + ["--stages", "stage2"])
     assert again["config"]["times"]["synth_s"] is None  # ... then reused
-    assert set(again["results"]) == {"stage2_wall_s", "stage2_peak_gb", "total_wall_s", "peak_gb"} | prep
+    assert set(again["results"]) == {"stage2_wall_s", "stage2_peak_gb"} | prep  # one stage: no total row
     assert all(again["config"]["times"][f"{m}_s"] > 0 for m in e2e.PREP)  # the preprocessing ran again ...
     only_prep = e2e.main(args + ["--stages", "", "--reuse-prep"])  # ... and is kept when asked to
-    assert set(only_prep["results"]) == prep
+    assert set(only_prep["results"]) == set()  # nothing was timed: no rows
     assert all(only_prep["config"]["times"][f"{m}_s"] is None for m in ("synth", *e2e.PREP))
     (tmp_path / "e2e" / "prep.json").write_text("{}")  # another scene/params: not reused
     redo = e2e.main(args + ["--stages", "", "--reuse-prep"])["config"]["times"]
@@ -126,3 +126,5 @@ def test_report_quotes_the_json_and_judges_targets(tmp_path):
     ov = doc["results"]["overhead_joint"]["value"]
     row = next(x for x in lines if x.startswith("| feature-field overhead (joint / plain) |"))
     assert f"{ov:.4g} x" in row and ("met" in row) == (ov <= 1.2)
+    (tmp_path / "parity.json").write_text(json.dumps({"results": [{"key": "psnr"}]}))  # parity's own format
+    assert report.main([str(tmp_path / "stage1.json"), str(tmp_path / "parity.json")]) == text  # skipped

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.losses import l1_loss, ld_loss, ld_loss_terms, photometric_loss, psnr, ssim, ssim_map
+from pipeline.losses import (l1_loss, ld_loss, ld_loss_terms, photometric_loss, psnr, ssim, ssim_map,
+                             ssim_metric)
 
 
 def ssim_reference(x: np.ndarray, y: np.ndarray, padding: str) -> float:
@@ -60,6 +61,33 @@ def test_ssim_of_constant_images_closed_form():
     c1 = 0.01 ** 2
     assert ssim(x, y, "valid").item() == pytest.approx((2 * a * b + c1) / (a * a + b * b + c1), abs=1e-12)
     assert ssim_map(x, y, padding="valid").shape == (1, 5, 5, 1)
+
+
+def _flat_pair(device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Piecewise-constant image and a copy off by ~1/255: the flat regions where E[x^2] - mu^2 cancels."""
+    g = torch.Generator().manual_seed(3)
+    blocks = torch.rand(1, 8, 8, 3, generator=g)  # [1, 8, 8, 3]
+    x = blocks.repeat_interleave(12, 1).repeat_interleave(12, 2)  # [1, 96, 96, 3]
+    y = (x + 0.004 * torch.randn(x.shape, generator=g)).clamp(0, 1)
+    return x.to(device), y.to(device)
+
+
+def test_ssim_metric_is_float64_valid_ssim():
+    x, y = _flat_pair("cpu")
+    ref = ssim_reference(x[0, :30, :30].double().numpy(), y[0, :30, :30].double().numpy(), "valid")
+    assert ssim_metric(x[:, :30, :30], y[:, :30, :30]).item() == pytest.approx(ref, abs=1e-12)
+    assert ssim_metric(x, y).dtype == torch.float64
+    assert 0.5 < ssim_metric(x, y).item() < 1.0
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_ssim_metric_on_cuda_equals_cpu_and_stays_below_one():
+    x, y = _flat_pair("cpu")
+    cpu = ssim_metric(x, y).item()
+    cuda = ssim_metric(x.cuda(), y.cuda()).item()
+    assert cuda == pytest.approx(cpu, abs=1e-9)
+    assert cuda < 1.0
 
 
 def test_photometric_is_weighted_l1_plus_dssim():

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from pipeline.errors import InputError
-from pipeline.losses import psnr, ssim
+from pipeline.losses import psnr, ssim_metric
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.models.gaussians import gaussians_from_numpy
 from pipeline.render import footprint_mask, rasterize
@@ -153,7 +153,7 @@ def evaluate_views(gaussians: Mapping[str, Tensor], field: GaussianFeatureField,
                             backend=backend)
         img = img.clamp(0, 1)
         ps.append(psnr(img, gt).item())
-        ss.append(ssim(img, gt, padding="valid").item())
+        ss.append(ssim_metric(img, gt).item())
         for li in range(len(levels)):
             idx = ld_index[v, li].long()  # [H, W]
             valid = idx >= 0
