@@ -9,33 +9,15 @@ import numpy as np
 import torch
 
 from pipeline.cli import StageContext
-from pipeline.progress import Progress, log
+from pipeline.progress import log
 from pipeline.schemas import CODEBOOK, FEATURES, MASKS, STAGE2, VIEWS
 from pipeline.store import StoreWriter, open_store
 from pipeline.supervision import check_same_scene, row_index
-from pipeline.train.stage1 import render_ld
-from pipeline.train.stage2 import PixelPoolBuilder, Stage2Config, Stage2Data, train_stage2
+from pipeline.train.stage2 import Stage2Config, Stage2Data, build_pools, train_stage2
 from pipeline.trained import decoder_states_to_arrays, load_stage1
 
 NAME = "stage2"
 NAMESPACES = ("stage2",)
-
-
-@torch.no_grad()
-def build_pools(model, views, rows: np.ndarray, cfg: Stage2Config, device) -> list:
-    """Render each training view's LD map once per level (stage 1 is frozen) and keep a pool of masked pixels."""
-    K = torch.as_tensor(views["K"], device=device)
-    w2c = torch.as_tensor(views["w2c"], device=device)
-    H, W = views.sizes["H"], views.sizes["W"]
-    train = np.flatnonzero(views["train"])
-    builders = [PixelPoolBuilder(lv, cfg.pool_per_view, cfg.seed) for lv in model.levels]
-    with Progress(len(train), "stage2 render LD pools", unit="views") as prog:
-        for v in train.tolist():
-            for li, b in enumerate(builders):
-                ld = render_ld(model.gaussians, model.field, K[v:v + 1], w2c[v:v + 1], W, H, li)[0]  # [H, W, d]
-                b.add_view(ld, torch.as_tensor(rows[v, li], device=device))
-            prog.update(1)
-    return [b.finish() for b in builders]
 
 
 def run(ctx: StageContext) -> None:
@@ -49,7 +31,11 @@ def run(ctx: StageContext) -> None:
         check_same_scene(views, s)
     model = load_stage1(ctx.paths.store("stage1"), device)
     rows = row_index(masks, model.levels)  # [V, L, H, W] rows into features
-    data = Stage2Data(tuple(build_pools(model, views, rows, cfg, device)), feats["features"], cb["centroids"])
+    K = torch.as_tensor(views["K"], device=device)  # [V, 3, 3]
+    w2c = torch.as_tensor(views["w2c"], device=device)  # [V, 4, 4]
+    pools = build_pools(model.gaussians, model.field, model.levels, K, w2c, views.sizes["W"], views.sizes["H"], rows,
+                        np.flatnonzero(views["train"]).tolist(), cfg.pool_per_view, cfg.seed)
+    data = Stage2Data(tuple(pools), feats["features"], cb["centroids"])
     res = train_stage2(data, cfg, device, ckpt_dir=ctx.paths.checkpoints(NAME))
     arrays, meta = decoder_states_to_arrays({r.level: r.state for r in res.levels})
     with StoreWriter(ctx.paths.store("stage2"), STAGE2, stage=NAME, params=ctx.resolved(stage2=cfg),

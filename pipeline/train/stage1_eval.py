@@ -103,15 +103,32 @@ def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | Per
 
 @torch.no_grad()
 def gaussian_ld_features(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures,
-                         chunk: int = 1 << 18) -> Tensor:
-    """m_i for every Gaussian and every level -> [N, L, d] float32 (chunked over N to bound memory)."""
+                         chunk: int = 1 << 18, bf16: bool = False) -> Tensor:
+    """m_i for every Gaussian and every level -> [N, L, d] float32 (chunked over N to bound memory; bf16 = the
+    MLP under `field_context`, as training runs it on CUDA)."""
     if isinstance(field, PerGaussianFeatures):
         return gaussians["ld_features"].detach().float().clone()
     means, sh0 = gaussians["means"], gaussians["sh0"]
-    parts = [field(means[i:i + chunk], sh0[i:i + chunk]).float() for i in range(0, len(means), chunk)]
+    with field_context(means.device, bf16):
+        parts = [field(means[i:i + chunk], sh0[i:i + chunk]).float() for i in range(0, len(means), chunk)]
     if not parts:
         return means.new_zeros(0, field.n_levels, field.dim)
     return torch.cat(parts, 0)
+
+
+def render_ld_levels(gaussians: Mapping[str, Tensor], m: Tensor, Ks: Tensor, w2c: Tensor, width: int, height: int,
+                     *, near_plane: float = 0.01, far_plane: float = 1e10, backend: str = "auto",
+                     semantic_opacity: bool = True) -> Tensor:
+    """Every level's LD map from cached codes m [N, L, d] (`gaussian_ld_features`) -> [C, L, H, W, d].
+
+    Why: m_i does not depend on the view, and the blending weights do not depend on the channel, so one raster
+    call of L*d channels gives each level's `render_ld` map (to float rounding) without rerunning the field MLP
+    per view and level, and projects and tiles the Gaussians once instead of L times (gsplat still composites
+    32 channels at a time)."""
+    n, L, d = m.shape
+    out = render_features(gaussians, m.reshape(n, L * d), Ks, w2c, width, height, near_plane=near_plane,
+                          far_plane=far_plane, backend=backend, semantic_opacity=semantic_opacity)  # [C, H, W, L*d]
+    return out.unflatten(-1, (L, d)).permute(0, 3, 1, 2, 4)  # [C, L, H, W, d] (a view)
 
 
 def load_stage1_model(gaussians: Mapping[str, np.ndarray], field_state: Mapping[str, np.ndarray],
@@ -141,11 +158,13 @@ def evaluate_views(gaussians: Mapping[str, Tensor], field: GaussianFeatureField,
                    bf16: bool = False, semantic_opacity: bool = True) -> dict[str, float]:
     """Eval metrics over `views`: mean per-view PSNR and SSIM ("valid" windows, as torchmetrics), and the LD
     cosine on pixels with a mask, pooled over all eval pixels, per level (`ld_cos_<level>`) and their mean
-    over the levels that have any mask (`ld_cos`)."""
+    over the levels that have any mask (`ld_cos`). The codes m_i are computed once and each view's levels are one
+    raster call (`render_ld_levels`: the same maps as `render_ld` per level)."""
     H, W = images.shape[1:3]
     ps, ss = [], []
     cos_sum = [0.0] * len(levels)
     cos_n = [0] * len(levels)
+    m = gaussian_ld_features(gaussians, field, bf16=bf16)  # [N, L, d]: once, not per view and level
     for v in views.tolist():
         sl = slice(v, v + 1)
         gt = images[sl].float() / 255.0  # [1, H, W, 3]
@@ -154,14 +173,17 @@ def evaluate_views(gaussians: Mapping[str, Tensor], field: GaussianFeatureField,
         img = img.clamp(0, 1)
         ps.append(psnr(img, gt).item())
         ss.append(ssim_metric(img, gt).item())
+        idx_v = ld_index[v].long()  # [L, H, W]
+        if not bool((idx_v >= 0).any()):
+            continue
+        maps = render_ld_levels(gaussians, m, Ks[sl], w2c[sl], W, H, near_plane=near_plane, far_plane=far_plane,
+                                backend=backend, semantic_opacity=semantic_opacity)[0]  # [L, H, W, d]
         for li in range(len(levels)):
-            idx = ld_index[v, li].long()  # [H, W]
+            idx = idx_v[li]  # [H, W]
             valid = idx >= 0
             if not bool(valid.any()):
                 continue
-            pred = render_ld(gaussians, field, Ks[sl], w2c[sl], W, H, li, near_plane=near_plane,
-                             far_plane=far_plane, backend=backend, bf16=bf16,
-                             semantic_opacity=semantic_opacity)[0]  # [H, W, d]
+            pred = maps[li]  # [H, W, d]
             cos = torch.nn.functional.cosine_similarity(pred[valid], codes[idx[valid]], dim=-1, eps=1e-8)
             cos_sum[li] += float(cos.sum())
             cos_n[li] += int(valid.sum())

@@ -6,7 +6,7 @@ L1 is the mean absolute difference over the D channels (torch's l1_loss), not th
 would outweigh the cosine term ~500x and the paper gives the two terms equal weight.
 
 Memory (why a pixel pool): 200 views of 988x731 at d = 16 are 4.6 GB of fp16 LD maps per level, and dense 512-D
-targets would be 150x that. Instead the caller streams views through `PixelPoolBuilder`, which keeps up to
+targets would be 150x that. Instead `build_pools` streams views through `PixelPoolBuilder`, which keeps up to
 `pool_per_view` uniformly sampled *masked* pixels per view: their rendered LD value (fp16 [P, d]) and the int32 row
 of their mask's CLIP feature in the shared table `features` [R, D]. 200 views x 65,536 = 13 M pixels = 0.5 GB per
 level on the GPU; each iteration draws `n_pixels` of them with replacement from a seeded torch.Generator on the
@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import zlib
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -35,7 +36,9 @@ from torch import Tensor
 from pipeline.errors import InputError, ParamError, TrainingError
 from pipeline.models.attention import (CodebookAttention, Decoder, DecoderState, MLPDecoder, attention_entropy,
                                        random_codebook)
+from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.progress import Progress, log
+from pipeline.train.stage1_eval import gaussian_ld_features, render_ld, render_ld_levels
 
 CKPT_VERSION = 1
 
@@ -171,6 +174,32 @@ class PixelPoolBuilder:
         if not self._ld or sum(len(r) for r in self._row) == 0:
             raise InputError(f"stage2 pool {self.name!r}: no masked pixel in any view")
         return Stage2Level(self.name, np.concatenate(self._ld), np.concatenate(self._row))
+
+
+@torch.no_grad()
+def build_pools(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures,
+                levels: Sequence[str], Ks: Tensor, w2c: Tensor, width: int, height: int, rows: np.ndarray,
+                train_views: Sequence[int], pool_per_view: int, seed: int, *, reference: bool = False
+                ) -> list[Stage2Level]:
+    """The stage-2 training pool of every level from the frozen stage 1: each training view's LD maps, streamed
+    through one PixelPoolBuilder per level.
+
+    Ks [V, 3, 3] and w2c [V, 4, 4] on the Gaussians' device, rows int [V, L, H, W] (supervision.row_index). The
+    codes m_i do not depend on the view, so they are computed once ([N, L, d]) and each view is one raster call
+    of all levels (`render_ld_levels`). reference=True renders every (view, level) with `render_ld` instead, the
+    field MLP rerun each time (L x V field evaluations): the obvious path the tests compare the pools with.
+    Both keep the settings stage 2 always rendered with, render_ld's defaults: semantic opacity, fp32 field."""
+    builders = [PixelPoolBuilder(lv, pool_per_view, seed) for lv in levels]
+    m = None if reference else gaussian_ld_features(gaussians, field)  # [N, L, d], once for every view
+    with Progress(len(train_views), "stage2 render LD pools", unit="views") as prog:
+        for v in train_views:
+            K, vm = Ks[v:v + 1], w2c[v:v + 1]  # [1, 3, 3], [1, 4, 4]
+            maps = None if reference else render_ld_levels(gaussians, m, K, vm, width, height)[0]  # [L, H, W, d]
+            for li, b in enumerate(builders):
+                ld = render_ld(gaussians, field, K, vm, width, height, li)[0] if reference else maps[li]  # [H, W, d]
+                b.add_view(ld, torch.as_tensor(rows[v, li], device=Ks.device))
+            prog.update(1)
+    return [b.finish() for b in builders]
 
 
 # -------------------------------------------------------------------------------------------- results

@@ -207,3 +207,86 @@ def test_fast_losses_equal_the_reference_with_gradients(scale):
     for k, g in out["ref"][1].items():
         assert float(g.abs().max()) > 0, k
         torch.testing.assert_close(out["fast"][1][k], g, rtol=1e-8, atol=1e-12, msg=lambda s: f"{k}: {s}")
+
+
+# ----- the training pools: cached m_i rendered in one raster call vs render_ld per (view, level) -----------------
+def _pool_scene(device: str, per_gaussian: bool, n: int):
+    """test_visible_field's scene (Gaussians behind the camera, off the image, below the 1/255 cut: the reference's
+    visible-only field path really skips some) with 3 levels of d = 16, and random mask rows (-1 = none)."""
+    from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
+    from tests.train.test_visible_field import _scene
+
+    gauss, K, w2c = _scene(n, device)
+    gauss = {k: v.detach() for k, v in gauss.items()}
+    torch.manual_seed(4)
+    if per_gaussian:  # the "w/o GFF" ablation: the codes are the Gaussians' own array
+        gauss["ld_features"] = torch.randn(n, 3, 16, device=device)
+        field = PerGaussianFeatures(3, 16)
+    else:
+        field = GaussianFeatureField(n_freqs=4, width=32, layers=3, n_levels=3, dim=16).to(device).eval()
+        field.set_bounds(gauss["means"])
+    rows = np.random.default_rng(0).integers(-1, 40, size=(2, 3, 36, 48)).astype(np.int32)  # [V, L, H, W]
+    return gauss, field, K, w2c, rows
+
+
+def _check_pools(device: str, per_gaussian: bool, n: int) -> None:
+    """The maps to 1e-5 (fp32; measured: bit-identical on CPU); the pools' rows exactly (the pixel draw depends on
+    the masks only) and their fp16 LD values to one fp16 step (2^-10 relative): equal maps give equal pools, but a
+    last-bit fp32 difference (cuBLAS picks GEMM kernels by shape: 16 vs 48 output rows, n_vis vs N inputs) may
+    round to the neighbouring fp16 number, which no absolute 1e-5 can cover at |x| ~ 0.3."""
+    from pipeline.train.stage1_eval import gaussian_ld_features, render_ld, render_ld_levels
+    from pipeline.train.stage2 import build_pools
+
+    gauss, field, K, w2c, rows = _pool_scene(device, per_gaussian, n)
+    with torch.no_grad():
+        maps = render_ld_levels(gauss, gaussian_ld_features(gauss, field), K, w2c, 48, 36)  # [2, 3, 36, 48, 16]
+        for li in range(3):
+            ref = render_ld(gauss, field, K, w2c, 48, 36, li)  # [2, 36, 48, 16]
+            assert float(ref.abs().max()) > 0.05
+            print(f"{device} level {li}: max |one raster - render_ld| = {float((maps[:, li] - ref).abs().max()):.3g}")
+            torch.testing.assert_close(maps[:, li], ref, rtol=0, atol=1e-5)
+    args = (gauss, field, ("s", "m", "l"), K, w2c, 48, 36, rows, [1, 0], 300, 7)
+    fast, slow = build_pools(*args), build_pools(*args, reference=True)
+    assert [p.name for p in fast] == [p.name for p in slow] == ["s", "m", "l"]
+    for a, b in zip(fast, slow):
+        assert a.ld.shape == b.ld.shape == (600, 16) and a.ld.dtype == np.float16
+        np.testing.assert_array_equal(a.row, b.row)
+        print(f"{device} pool {a.name}: {int((a.ld != b.ld).sum())} of {a.ld.size} fp16 values differ")
+        np.testing.assert_allclose(a.ld.astype(np.float32), b.ld.astype(np.float32), rtol=2**-10, atol=1e-5)
+
+
+@pytest.mark.parametrize("per_gaussian", [False, True], ids=["field", "per_gaussian"])
+def test_pools_from_cached_codes_equal_per_level_render_ld(per_gaussian):
+    _check_pools("cpu", per_gaussian, 600)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("per_gaussian", [False, True], ids=["field", "per_gaussian"])
+def test_pools_from_cached_codes_equal_per_level_render_ld_cuda(per_gaussian):
+    """The same on CUDA, where both paths rasterize with gsplat (the 48 channels in its chunks of 32 and 16)."""
+    _check_pools("cuda", per_gaussian, 20_000)
+
+
+def test_stage1_eval_ld_cosine_equals_per_level_render_ld():
+    """evaluate_views renders each view's levels in one call from cached codes; its pooled LD cosines must be the
+    ones render_ld per (view, level) gives (a level without masks in a view is skipped there)."""
+    from pipeline.train.stage1_eval import evaluate_views, render_ld
+
+    gauss, field, K, w2c, rows = _pool_scene("cpu", False, 600)
+    rows[1, 2] = -1  # view 1 has no mask at level l
+    ld_index = torch.as_tensor(rows)  # [V, L, H, W]
+    codes = torch.nn.functional.normalize(torch.randn(40, 16, generator=torch.Generator().manual_seed(5)), dim=-1)
+    images = torch.zeros(2, 36, 48, 3, dtype=torch.uint8)
+    got = evaluate_views(gauss, field, images, K, w2c, ld_index, codes, np.array([0, 1]), ["s", "m", "l"])
+    for li, name in enumerate(["s", "m", "l"]):
+        cos = []
+        for v in (0, 1):
+            valid = ld_index[v, li] >= 0
+            if valid.any():
+                pred = render_ld(gauss, field, K[v:v + 1], w2c[v:v + 1], 48, 36, li)[0].detach()  # [H, W, d]
+                cos.append(torch.nn.functional.cosine_similarity(pred[valid], codes[ld_index[v, li][valid].long()],
+                                                                 dim=-1, eps=1e-8))
+        want = float(torch.cat(cos).mean())
+        assert abs(want) > 1e-3
+        assert got[f"ld_cos_{name}"] == pytest.approx(want, abs=1e-6)
+    assert got["ld_cos"] == pytest.approx(np.mean([got[f"ld_cos_{n}"] for n in "sml"]), abs=1e-12)
