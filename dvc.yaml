@@ -7,6 +7,7 @@ stages:
       cmd: opengaff synth ${key}
       deps:
         - pipeline/synth
+        - pipeline/ply.py
         - stages/synth.py
       params:
         - synth.${key}
@@ -22,6 +23,7 @@ stages:
         - stages/import_scene.py
         - pipeline/scene.py
         - pipeline/scannet.py
+        - pipeline/ply.py
         - pipeline/store.py
         - pipeline/schemas.py
       params:
@@ -129,6 +131,7 @@ stages:
         - stages/stage1.py
         - pipeline/train
         - pipeline/models
+        - pipeline/ply.py
         - pipeline/render
         - pipeline/losses.py
         - pipeline/supervision.py
@@ -235,6 +238,7 @@ stages:
         - pipeline/scoring.py
         - pipeline/metrics
         - pipeline/models/ply.py
+        - pipeline/ply.py
         - pipeline/labels.py
         - pipeline/viz.py
         - pipeline/store.py

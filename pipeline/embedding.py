@@ -60,35 +60,64 @@ def make_mask_embedder(cfg: EmbedConfig, scene_dir: Path, seed: int, device):
 
 
 def view_levels(masks_store, v: int, hw: tuple[int, int]) -> list[LevelMasks]:
-    """Rebuild view v's LevelMasks (full masks, boxes, scores, oracle object ids) from masks.zarr arrays."""
-    counts, offsets = masks_store["counts"], masks_store["offsets"]
+    """Rebuild view v's LevelMasks (full masks, boxes, scores, oracle object ids) from masks.zarr arrays.
+
+    Reads only view v's rows (masks.zarr is ordered by view, level, id) and their span of `bits`: whole fields
+    read per level made every view cost as much as the whole scene."""
+    counts, offsets = masks_store.array("counts")[v], masks_store.array("offsets")[v]  # [L], [L]
+    if len(counts) == 0:
+        return []
+    a, b = int(offsets[0]), int(offsets[-1]) + int(counts[-1])  # view v's rows
+    names = ("boxes", "scores", "bit_offset", "crop") + (("object",) if "object" in masks_store else ())
+    f = {k: np.asarray(masks_store.array(k)[a:b]) for k in names}
+    lo, hi = maskpack.span(f["bit_offset"], f["crop"])
+    bits = np.asarray(masks_store.array("bits")[lo:hi])  # uint8 [hi - lo]
     out = []
-    for li in range(counts.shape[1]):
-        a, n = int(offsets[v, li]), int(counts[v, li])
-        rows = slice(a, a + n)
-        m = maskpack.unpack(masks_store["bits"], masks_store["bit_offset"][rows], masks_store["crop"][rows], hw)
-        obj = masks_store["object"][rows] if "object" in masks_store else None
-        out.append(LevelMasks(m, masks_store["boxes"][rows], masks_store["scores"][rows], obj))
+    for li in range(len(counts)):
+        r0 = int(offsets[li]) - a
+        rows = slice(r0, r0 + int(counts[li]))
+        m = maskpack.unpack(bits, f["bit_offset"][rows] - lo, f["crop"][rows], hw)  # bool [n, H, W]
+        obj = f["object"][rows] if "object" in f else None
+        out.append(LevelMasks(m, f["boxes"][rows], f["scores"][rows], obj))
     return out
 
 
+def view_object_ids(objects: np.ndarray, offsets: np.ndarray, counts: np.ndarray, v: int) -> np.ndarray:
+    """int32 [n] object ids of view v's rows, levels in order (what the oracle reads instead of the masks)."""
+    parts = [objects[int(a):int(a) + int(n)] for a, n in zip(offsets[v], counts[v])]
+    return np.concatenate(parts) if parts else np.zeros(0, np.int32)
+
+
 def embed_views(images, masks_store, embedder, ckpt: ItemCheckpoints, dim: int) -> tuple[np.ndarray, int]:
-    """Features [M, dim] in masks.zarr row order; views already checkpointed are not embedded again."""
+    """Features [M, dim] in masks.zarr row order; views already checkpointed are not embedded again.
+
+    An embedder with `embed_objects` (the oracle) gets each view's object ids straight from masks.zarr: decoding
+    the image and unpacking full [H,W] masks it never looks at took most of the stage's time."""
     V, hw = images.shape[0], tuple(images.shape[1:3])
     done = 0
     if ckpt.resumed:
         log(f"[embed] resuming: {ckpt.resumed}/{V} views already done")
     todo = [v for v in range(V) if not ckpt.done(v)]
+    oracle = hasattr(embedder, "embed_objects")  # the oracle reads object ids and the view index, nothing else
+    if oracle:
+        if "object" not in masks_store:
+            raise InputError(f"{masks_store.path}: field 'object' is missing (the oracle embed backend needs "
+                             "masks from the oracle segment backend)")
+        objects = masks_store["object"]  # int32 [M]
+        offsets, counts = masks_store["offsets"], masks_store["counts"]  # [V, L], [V, L]
     with Progress(V, "embed", unit="views") as prog:
         prog.update(V - len(todo))
         for v in todo:
-            img = np.asarray(images[v])
-            levels = view_levels(masks_store, v, hw)
-            if hasattr(embedder, "embed_many"):  # crops of all levels share full batches
-                feats = list(embedder.embed_many((img, lm) for lm in levels))
+            if oracle:  # row for row what embed_masks gives level by level
+                feats = [embedder.embed_objects(view_object_ids(objects, offsets, counts, v), v)]
             else:
-                feats = [embedder.embed_masks(img, lm, v) for lm in levels]
-            f = np.concatenate(feats) if feats else np.zeros((0, dim), np.float32)
+                img = np.asarray(images[v])
+                levels = view_levels(masks_store, v, hw)
+                if hasattr(embedder, "embed_many"):  # crops of all levels share full batches
+                    feats = list(embedder.embed_many((img, lm) for lm in levels))
+                else:
+                    feats = [embedder.embed_masks(img, lm, v) for lm in levels]
+            f = np.concatenate(feats) if feats else np.zeros((0, dim), np.float32)  # [n, dim]
             ckpt.save(v, features=f.astype(np.float32))
             done += 1
             prog.update(1)

@@ -28,6 +28,14 @@ def pack(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return bits, np.asarray(offsets, np.int64).reshape(-1), np.asarray(crops, np.int32).reshape(-1, 4)
 
 
+def span(offsets: np.ndarray, crops: np.ndarray) -> tuple[int, int]:
+    """[start, end) of `bits` that holds the given rows, so a reader can fetch only that slice (no rows: 0, 0)."""
+    if len(offsets) == 0:
+        return 0, 0
+    ends = np.asarray(offsets, np.int64) + (crops[:, 2].astype(np.int64) * crops[:, 3] + 7) // 8  # [M]
+    return int(np.min(offsets)), int(ends.max())
+
+
 def unpack(bits: np.ndarray, offsets: np.ndarray, crops: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Inverse of `pack` for the given rows: -> bool [M,H,W]."""
     H, W = hw

@@ -35,6 +35,7 @@ import numpy as np
 from PIL import Image
 
 from pipeline.errors import InputError
+from pipeline.ply import read_ply_vertices
 from pipeline.progress import Progress, log
 from pipeline.scene import IMAGE_EXTS, ImportConfig, Views, load_rgb, scale_K, split, target_size
 
@@ -54,85 +55,7 @@ class Frame:
     size: tuple[int, int]  # (w, h) of the image file
 
 
-# ----------------------------------------------------------------------------------------------------------- PLY
-
-_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
-              "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2", "uint16": "u2",
-              "int32": "i4", "uint32": "u4", "float32": "f4", "float64": "f8"}
-
-
-def read_ply_vertices(path: Path) -> dict[str, np.ndarray]:
-    """The `vertex` element of a PLY (ascii, binary_little_endian or binary_big_endian) -> {property: array [N]}.
-
-    Faces and other elements after the vertices are not read (ScanNet meshes have faces; only vertices matter here).
-    """
-    path = Path(path)
-    try:
-        f = open(path, "rb")
-    except FileNotFoundError:
-        raise InputError(f"{path}: PLY file not found") from None
-    with f:
-        if f.readline().strip() != b"ply":
-            raise InputError(f"{path}: not a PLY file (first line is not 'ply')")
-        fmt, elems = None, []  # elems: [name, count, [(prop, type | None for a list)]]
-        while True:
-            line = f.readline()
-            if not line:
-                raise InputError(f"{path}: PLY header has no end_header")
-            tok = line.decode("ascii", "replace").split()
-            if not tok or tok[0] in ("comment", "obj_info"):
-                continue
-            if tok[0] == "end_header":
-                break
-            try:
-                if tok[0] == "format":
-                    fmt = tok[1]
-                elif tok[0] == "element":
-                    elems.append((tok[1], int(tok[2]), []))
-                elif tok[0] == "property":
-                    is_list = tok[1] == "list"
-                    t = None if is_list else _PLY_TYPES.get(tok[1])
-                    if not is_list and t is None:
-                        raise InputError(f"{path}: unknown PLY property type {tok[1]!r}")
-                    elems[-1][2].append((tok[-1], t))
-            except (IndexError, ValueError):
-                raise InputError(f"{path}: malformed PLY header line {line.strip()[:80]!r}") from None
-        order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": None}
-        if fmt not in order:
-            raise InputError(f"{path}: PLY format {fmt!r} unsupported (ascii, binary_little_endian, binary_big_endian)")
-        names = [e[0] for e in elems]
-        if "vertex" not in names:
-            raise InputError(f"{path}: PLY has no 'vertex' element")
-        vi = names.index("vertex")
-        _, n, props = elems[vi]
-        if any(t is None for _, t in props):
-            raise InputError(f"{path}: vertex element has a list property (unsupported)")
-        dt = np.dtype([(p, t) for p, t in props])
-        if fmt == "ascii":
-            return _ascii_vertices(f.read(), path, elems[:vi], n, dt)
-        dt = dt.newbyteorder(order[fmt])
-        for ename, cnt, eprops in elems[:vi]:
-            if any(t is None for _, t in eprops):
-                raise InputError(f"{path}: element {ename!r} before the vertices has a list property (unsupported)")
-            f.seek(cnt * np.dtype([(p, t) for p, t in eprops]).itemsize, 1)
-        buf = f.read(n * dt.itemsize)
-        if len(buf) < n * dt.itemsize:
-            raise InputError(f"{path}: PLY is truncated ({len(buf)} of {n * dt.itemsize} vertex bytes)")
-        rec = np.frombuffer(buf, dtype=dt, count=n)
-    return {p: rec[p].astype(rec.dtype[p].newbyteorder("=")) for p in dt.names}
-
-
-def _ascii_vertices(body: bytes, path: Path, before: list, n: int, dt: np.dtype) -> dict[str, np.ndarray]:
-    lines = [ln for ln in body.decode("ascii", "replace").splitlines() if ln.strip()]
-    skip = sum(cnt for _, cnt, _ in before)
-    rows = lines[skip: skip + n]
-    if len(rows) < n:
-        raise InputError(f"{path}: PLY is truncated ({len(rows)} of {n} vertex lines)")
-    try:
-        vals = np.array([ln.split() for ln in rows], dtype=np.float64).reshape(n, len(dt.names))  # [N, props]
-    except ValueError:
-        raise InputError(f"{path}: vertex lines do not each hold {len(dt.names)} numbers") from None
-    return {p: vals[:, k].astype(dt[p]) for k, p in enumerate(dt.names)}
+# ---------------------------------------------------------------------------------------------------------- mesh
 
 
 def find_mesh(scene_dir: Path) -> Path:

@@ -1,6 +1,6 @@
 import numpy as np
 
-from pipeline.maskpack import pack, unpack
+from pipeline.maskpack import pack, span, unpack
 
 
 def test_roundtrip_random_and_empty():
@@ -14,3 +14,13 @@ def test_roundtrip_random_and_empty():
     np.testing.assert_array_equal(unpack(bits, off, crops, (17, 23)), m)
     np.testing.assert_array_equal(unpack(bits, off[2:3], crops[2:3], (17, 23))[0], m[2])
     assert pack(np.zeros((0, 4, 4), bool))[0].shape == (0,)
+
+
+def test_span_is_the_slice_of_bits_a_subset_needs():
+    rng = np.random.default_rng(1)
+    m = rng.random((6, 10, 12)) > 0.5  # bool [6, 10, 12]
+    m[4] = False
+    bits, off, crops = pack(m)
+    lo, hi = span(off[2:5], crops[2:5])
+    assert (lo, hi) == (off[2], off[5]) and span(off[:0], crops[:0]) == (0, 0)
+    np.testing.assert_array_equal(unpack(bits[lo:hi], off[2:5] - lo, crops[2:5], (10, 12)), m[2:5])

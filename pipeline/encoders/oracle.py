@@ -144,9 +144,11 @@ class OracleImage:
         self._emb = {i: emb[k] for k, i in enumerate(ids)}
 
     def embed_objects(self, object_ids: np.ndarray, view_index: int) -> np.ndarray:
-        """float32 [M, dim] unit features of the given object ids in view `view_index`."""
-        out = np.zeros((len(object_ids), self.dim), np.float32)
-        for k, oid in enumerate(np.asarray(object_ids).tolist()):
+        """float32 [M, dim] unit features of the given object ids in view `view_index`; each distinct id is
+        computed once (a view's levels repeat its ids) and every row depends only on its own id."""
+        uniq, inv = np.unique(np.asarray(object_ids, np.int64), return_inverse=True)  # [U], [M]
+        out = np.zeros((len(uniq), self.dim), np.float32)
+        for k, oid in enumerate(uniq.tolist()):
             if oid not in self._emb:
                 raise InputError(f"{self.objects_file}: object id {oid} of an oracle mask is not listed")
             v = self._emb[oid].astype(np.float64)
@@ -154,7 +156,7 @@ class OracleImage:
                 v = v + self.noise_std / np.sqrt(self.dim) * hash_normal(
                     f"opengaff-oracle-noise:{self.seed}:{int(view_index)}:{oid}", self.dim)
             out[k] = v / np.linalg.norm(v)
-        return out
+        return out[inv.reshape(-1)]  # [M, dim]
 
     def embed_masks(self, image: np.ndarray, level: LevelMasks, view_index: int) -> np.ndarray:
         if level.object_ids is None:

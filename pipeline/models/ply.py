@@ -1,6 +1,6 @@
 """PLY files: the standard 3DGS splat layout (what SuperSplat, antimatter15, gsplat's viewer ... open) and plain
-coloured point clouds (for predicted-label exports). Binary little endian, one `vertex` element, scalar
-properties only. Files are written to a temporary sibling and renamed into place.
+coloured point clouds (for predicted-label exports). Written binary little endian, one `vertex` element, scalar
+properties only, to a temporary sibling renamed into place; read through pipeline.ply.
 
 3DGS splat layout (INRIA `save_ply`): x y z nx ny nz f_dc_0..2 f_rest_0..(3(K-1)-1) opacity scale_0..2 rot_0..3
   f_rest is channel-major: all K-1 coefficients of R, then G, then B (shN [N,K-1,3] transposed to [N,3,K-1]);
@@ -15,10 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.ply import read_ply_vertices
 
-_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
-              "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1", "int16": "<i2", "uint16": "<u2",
-              "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8"}
 _NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
               "f4": "float", "f8": "double"}
 
@@ -52,35 +50,9 @@ def write_ply(path: str | Path, props: dict[str, np.ndarray]) -> None:
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a binary-little-endian PLY with one vertex element of scalar properties -> {name: array [N]}."""
-    path = Path(path)
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise InputError(f"{path}: not a PLY file")
-        n, fields, fmt = None, [], None
-        while True:
-            line = f.readline()
-            if not line:
-                raise InputError(f"{path}: PLY header has no end_header")
-            tok = line.decode("ascii", "replace").split()
-            if not tok or tok[0] in ("comment", "obj_info"):
-                continue
-            if tok[0] == "format":
-                fmt = tok[1]
-            elif tok[0] == "element":
-                if n is not None or tok[1] != "vertex":
-                    raise InputError(f"{path}: only a single 'vertex' element is supported")
-                n = int(tok[2])
-            elif tok[0] == "property":
-                if tok[1] == "list" or tok[1] not in _PLY_TYPES:
-                    raise InputError(f"{path}: unsupported PLY property {' '.join(tok[1:])}")
-                fields.append((tok[2], _PLY_TYPES[tok[1]]))
-            elif tok[0] == "end_header":
-                break
-        if fmt != "binary_little_endian":
-            raise InputError(f"{path}: PLY format {fmt!r} unsupported (binary_little_endian only)")
-        rec = np.frombuffer(f.read(), dtype=np.dtype(fields), count=n or 0)
-    return {k: rec[k].copy() for k, _ in fields}
+    """The vertex properties of a binary PLY -> {name: array [N]}. Ascii is refused: splat files are binary, and an
+    ascii one is parsed through Python strings (about 15 s and 7 GB per million 3DGS splats)."""
+    return read_ply_vertices(path, allow_ascii=False)
 
 
 def write_gaussian_ply(path: str | Path, means: np.ndarray, quats: np.ndarray, scales: np.ndarray,

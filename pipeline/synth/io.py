@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from pipeline.ply import read_ply_mesh as read_ply  # noqa: F401  (re-exported: reads back what write_ply writes)
+
 PNG_LEVEL = 6
 
 
@@ -77,43 +79,3 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray | None = None)
             fr["n"] = 3
             fr["v"] = faces
             f.write(fr.tobytes())
-
-
-def read_ply(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
-    """Minimal binary_little_endian reader for what write_ply writes (and ScanNet's vh_clean_2 files)."""
-    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "char": "i1", "ushort": "<u2", "short": "<i2",
-             "uint": "<u4", "int": "<i4", "float32": "<f4", "uint8": "u1", "int32": "<i4", "uint16": "<u2"}
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    header = data[:end].decode("ascii").splitlines()
-    if "format binary_little_endian 1.0" not in header:
-        raise ValueError(f"{path}: only binary_little_endian PLY is supported")
-    elems: list[tuple[str, int, list[tuple[str, str]]]] = []
-    for ln in header:
-        p = ln.split()
-        if p[0] == "element":
-            elems.append((p[1], int(p[2]), []))
-        elif p[0] == "property":
-            elems[-1][2].append((p[-1], " ".join(p[1:-1])))
-    off = end
-    vert, faces = {}, None
-    for name, n, props in elems:
-        if name == "vertex":
-            dt = np.dtype([(pn, types[pt]) for pn, pt in props])
-            arr = np.frombuffer(data, dtype=dt, count=n, offset=off)
-            off += n * dt.itemsize
-            vert = {k: arr[k].copy() for k in dt.names}
-        elif name == "face":
-            (pn, pt), = props
-            _, cnt, idx = pt.split()
-            if cnt != "uchar" or idx not in ("int", "int32", "uint"):
-                raise ValueError(f"{path}: unsupported face list type {pt}")
-            dt = np.dtype([("n", "u1"), ("v", types[idx], (3,))])
-            arr = np.frombuffer(data, dtype=dt, count=n, offset=off)
-            if n and (arr["n"] != 3).any():
-                raise ValueError(f"{path}: only triangle faces are supported")
-            off += n * dt.itemsize
-            faces = arr["v"].astype(np.int64)
-        else:
-            raise ValueError(f"{path}: unsupported element {name}")
-    return vert, faces

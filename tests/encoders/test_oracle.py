@@ -100,3 +100,13 @@ def test_image_embedder_names_and_view_noise(tmp_path):
     assert ((a * f).sum(1) > 0.85).all()  # still close to the clean name embedding
     with pytest.raises(InputError, match="object id 9"):
         clean.embed_objects(np.array([9]), 0)
+
+
+def test_image_embedder_repeated_ids_get_their_own_rows(tmp_path):
+    """Each distinct id is computed once per call: repeated and reordered ids give the rows of one-id calls."""
+    _scene(tmp_path)
+    noisy = OracleImage(tmp_path / "oracle" / "objects.json", text=OracleText(dim=32), noise_std=0.3, seed=2)
+    ids = np.array([300, 3, 300, 7, 3], np.int32)
+    f = noisy.embed_objects(ids, 4)  # [5, 32]
+    np.testing.assert_array_equal(f, np.concatenate([noisy.embed_objects(np.array([i]), 4) for i in ids]))
+    assert f.dtype == np.float32 and noisy.embed_objects(np.zeros(0, np.int32), 4).shape == (0, 32)
