@@ -26,7 +26,7 @@ from pipeline.query import (Selection3DConfig, classify_gaussians, gaussian_rele
 from pipeline.relevance import NEGATIVES
 from pipeline.scene import scale_K
 from pipeline.train.stage1 import gaussian_ld_features, render_rgb
-from pipeline.train.stage1_eval import render_features
+from pipeline.train.stage1_eval import render_ld_levels
 
 
 @dataclass(frozen=True)
@@ -102,9 +102,9 @@ def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray,
     neg = torch.as_tensor(text.encode_text(list(cfg.negatives)), device=device)  # [J, D]
     # m_i depends on the (frozen) Gaussians only: computed once, every frame rasterizes these codes (the same
     # LD maps as render_ld, which would rerun the field MLP per frame and level)
-    m = gaussian_ld_features(g, model.field).permute(1, 0, 2).contiguous()  # [L, N, d]
+    m_nld = gaussian_ld_features(g, model.field)  # [N, L, d]
+    m = m_nld.permute(1, 0, 2).contiguous()  # [L, N, d]
     scales, opac = torch.exp(g["scales"]), torch.sigmoid(g["opacities"])
-    L = len(decoders)
     out = []
     with Progress(len(frames), "query frames", unit="frames") as prog:
         for fr in frames:
@@ -114,7 +114,7 @@ def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray,
             cats = [c.category for c in fr.labels.categories]
             pos = torch.as_tensor(text.encode_text(cats), device=device)  # [Q, D]
             rgb, _ = render_rgb(g, Kv, vm, W, H)
-            ld = torch.stack([render_features(g, m[li], Kv, vm, W, H)[0] for li in range(L)])  # [L, H, W, d]
+            ld = render_ld_levels(g, m_nld, Kv, vm, W, H)[0]  # [L, H, W, d], every level in one raster call
             rel2d = relevancy_maps(ld, decoders, pos, neg, cfg.temperature)  # [L, Q, H, W]
             rel3d = gaussian_relevancy(m, decoders, pos, neg, cfg.temperature)  # [L, N, Q]
             sel = select_gaussians(rel3d, cfg.selection, opac)

@@ -19,7 +19,7 @@ from pipeline.query import gaussian_relevancy, relevancy_maps, render_selection_
 from pipeline.schemas import VIEWS
 from pipeline.store import open_store
 from pipeline.train.stage1 import gaussian_ld_features, render_rgb
-from pipeline.train.stage1_eval import render_features
+from pipeline.train.stage1_eval import render_ld_levels
 from pipeline.trained import load_decoders, load_stage1
 
 NAME = "ask"
@@ -55,8 +55,9 @@ def ask(ctx: StageContext, text: str, view: str | None, out: Path | None) -> Non
     vm = torch.as_tensor(views["w2c"][v:v + 1], device=device)
     with torch.no_grad():
         rgb = (render_rgb(g, K, vm, W, H)[0][0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
-        m = gaussian_ld_features(g, model.field).permute(1, 0, 2).contiguous()  # [L, N, d] once, as the query
-        ld = torch.stack([render_features(g, m[li], K, vm, W, H)[0] for li in range(len(levels))])  # [L, H, W, d]
+        m_nld = gaussian_ld_features(g, model.field)  # [N, L, d] once, as the query stage
+        m = m_nld.permute(1, 0, 2).contiguous()  # [L, N, d]
+        ld = render_ld_levels(g, m_nld, K, vm, W, H)[0]  # [L, H, W, d]
         rel2d = relevancy_maps(ld, decoders, pos, neg, cfg.temperature)[:, 0]  # [L, H, W]
         opac = torch.sigmoid(g["opacities"])
         sel = select_gaussians(gaussian_relevancy(m, decoders, pos, neg, cfg.temperature), cfg.selection, opac)
