@@ -270,9 +270,9 @@ class _Iteration:
     """One training iteration: sample B pool pixels, losses, backward, Adam; its terms land in `stats`.
 
     Why a CUDA graph: the iteration is dozens of small kernels on [B, D] tensors, so eagerly the host's launches
-    outrun the GPU's work (H100: 4.28 ms per eager iteration, 2.21 ms replayed, 2.05 ms of kernels). On CUDA (cfg.cuda_graph) the first `warmup` calls run eagerly on a
-    side stream (real iterations, as the CUDA-graph recipe wants), then one iteration is captured and every later
-    call replays it. The pixel sampler's generator is registered with the graph, so each replay draws fresh
+    outrun the GPU's work (H100, bench/query: 4.19 ms per eager iteration, 1.60 ms replayed). On CUDA
+    (cfg.cuda_graph) the first `warmup` calls run eagerly on a side stream (real iterations, as the CUDA-graph
+    recipe wants), then one iteration is captured and every later call replays it. The pixel sampler's generator is registered with the graph, so each replay draws fresh
     pixels and `gen.get_state()` stays the resumable state. Any failure to capture falls back to eager calls."""
 
     def __init__(self, module: Decoder, opt: torch.optim.Optimizer, ld: Tensor, row: Tensor, feats: Tensor,
