@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline.ceiling import category_ids, oracle_labels, perfect_relevancy
 from pipeline.errors import InputError, ParamError
 from pipeline.labels import FrameLabels, load_label_dir
 from pipeline.metrics.classes import ClassList
@@ -86,18 +87,33 @@ def match_frames(label_dir: Path, names: list[str], known: set[str] | None = Non
 class FrameAnswer:
     rgb: np.ndarray  # uint8 [H, W, 3] rendered view
     categories: list[str]
-    relevancy: np.ndarray  # float16 [Q, L, H, W]
+    relevancy: np.ndarray  # float32 [Q, L, H, W]
     gt: np.ndarray  # bool [Q, H, W]
     pred3d: np.ndarray  # bool [Q, H, W]
     n_selected: np.ndarray  # int32 [Q]
     level3d: np.ndarray  # int32 [Q]
     max_rel3d: np.ndarray  # float32 [Q]
+    ceiling_relevancy: np.ndarray | None = None  # float32 [Q, 1, H, W] of perfect per-pixel features
+    ceiling_pred3d: np.ndarray | None = None  # bool [Q, H, W] of the perfect per-Gaussian labels
+
+
+@dataclass
+class Ceiling:
+    """What the perfect-feature run needs (pipeline/ceiling.py): the scene's oracle objects, each Gaussian's
+    oracle label (-1 = none), each eval frame's oracle id map at the label resolution, the oracle text encoder."""
+
+    objects: dict[int, str]
+    labels: torch.Tensor  # int64 [N]
+    id_maps: list[np.ndarray]  # uint16 [H, W] per eval frame, in `frames` order
+    text: object
 
 
 @torch.no_grad()
 def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray, w2c: np.ndarray,
-                  view_hw: tuple[int, int], cfg: QueryConfig, device) -> list[FrameAnswer]:
-    """2D relevancy (per level) and the 3D selection rendered to a mask, for every (frame, category)."""
+                  view_hw: tuple[int, int], cfg: QueryConfig, device,
+                  ceiling: Ceiling | None = None) -> list[FrameAnswer]:
+    """2D relevancy (per level) and the 3D selection rendered to a mask, for every (frame, category); with
+    `ceiling`, the same protocol on perfect features beside them."""
     g = model.gaussians
     neg = torch.as_tensor(text.encode_text(list(cfg.negatives)), device=device)  # [J, D]
     # m_i depends on the (frozen) Gaussians only: computed once, every frame rasterizes these codes (the same
@@ -120,15 +136,52 @@ def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray,
             sel = select_gaussians(rel3d, cfg.selection, opac)
             pred = torch.stack([render_selection_mask(g["means"], g["quats"], scales, opac, sel.selected[q], vm[0],
                                                       Kv[0], W, H, cfg.alpha_thresh) for q in range(len(cats))])
+            ceil_rel = ceil_pred = None
+            if ceiling is not None:
+                fi = len(out)
+                ceil_rel = perfect_relevancy(ceiling.id_maps[fi], ceiling.objects, ceiling.text, pos, neg,
+                                             cfg.temperature)[:, None].cpu().numpy()  # [Q, 1, H, W]
+                lab = ceiling.labels.to(g["means"].device)
+                ceil_pred = np.stack([render_selection_mask(
+                    g["means"], g["quats"], scales, opac,
+                    torch.isin(lab, torch.as_tensor(category_ids(ceiling.objects, c), dtype=lab.dtype,
+                                                    device=lab.device)),
+                    vm[0], Kv[0], W, H, cfg.alpha_thresh).cpu().numpy() for c in cats])  # [Q, H, W]
             out.append(FrameAnswer(
                 rgb=(rgb[0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy(), categories=cats,
-                relevancy=rel2d.permute(1, 0, 2, 3).cpu().numpy().astype(np.float16),
+                relevancy=rel2d.permute(1, 0, 2, 3).cpu().numpy().astype(np.float32),
                 gt=np.stack([c.mask for c in fr.labels.categories]).astype(bool), pred3d=pred.cpu().numpy(),
                 n_selected=sel.selected.sum(1).cpu().numpy().astype(np.int32),
                 level3d=sel.level.cpu().numpy().astype(np.int32),
-                max_rel3d=sel.max_relevancy.cpu().numpy().astype(np.float32)))
+                max_rel3d=sel.max_relevancy.cpu().numpy().astype(np.float32),
+                ceiling_relevancy=ceil_rel, ceiling_pred3d=ceil_pred))
             prog.update(1)
     return out
+
+
+def oracle_ceiling(model, views, scene_dir: Path, frames: list[EvalFrame], text, device) -> Ceiling:
+    """The perfect-feature inputs of a scene with oracle/ ground truth: Gaussian labels voted over the training
+    views' id maps, and each eval frame's id map at its label resolution."""
+    import cv2
+
+    from pipeline.encoders.oracle import read_id_map
+    from pipeline.scene import read_objects
+
+    H, W = views.sizes["H"], views.sizes["W"]
+    names = views.names("names")
+    masks = Path(scene_dir) / "oracle" / "masks"
+
+    def id_map(name: str, h: int, w: int) -> np.ndarray:
+        ids = read_id_map(masks / f"{Path(name).stem}.png")
+        return ids if ids.shape == (h, w) else cv2.resize(ids, (w, h), interpolation=cv2.INTER_NEAREST)
+
+    train = np.flatnonzero(views["train"])
+    g = model.gaussians
+    Ks = torch.as_tensor(views["K"][train], device=device)
+    w2c = torch.as_tensor(views["w2c"][train], device=device)
+    labels = oracle_labels(g, Ks, w2c, [id_map(names[v], H, W) for v in train.tolist()], W, H)
+    eval_maps = [id_map(names[f.view], f.labels.height, f.labels.width) for f in frames]
+    return Ceiling(read_objects(Path(scene_dir)), labels, eval_maps, text)
 
 
 @torch.no_grad()

@@ -75,13 +75,13 @@ STAGE2 = Schema("stage2", 1, (
 ), attrs=("scene", "levels", "decoders"), prefixes=("decoder.",))  # decoder.<level>.<name>: trained weights + codebook
 
 # One row per (eval frame, label category) pair; maps at the label resolution.
-QUERY = Schema("query", 1, (
+QUERY = Schema("query", 2, (
     Field("frames", STR, ("E",)),
     Field("frame_view", "int32", ("E",)),
     Field("rgb", "uint8", ("E", "H", "W", 3)),
     Field("pair_frame", "int32", ("Q",)),
     Field("pair_category", STR, ("Q",)),
-    Field("relevancy", "float16", ("Q", "L", "H", "W")),
+    Field("relevancy", "float32", ("Q", "L", "H", "W")),  # float32 through scoring (float16 ties at 1.0)
     Field("gt", "bool", ("Q", "H", "W")),
     Field("pred3d", "bool", ("Q", "H", "W")),
     Field("n_selected", "int32", ("Q",)),
@@ -89,6 +89,8 @@ QUERY = Schema("query", 1, (
     Field("max_rel3d", "float32", ("Q",)),
     Field("boxes", "float32", ("B", 4)),  # x1 y1 x2 y2 of every GT box, box_pair = its pair
     Field("box_pair", "int32", ("B",)),
+    Field("ceiling_relevancy", "float32", ("Q", 1, "H", "W"), optional=True),  # perfect features (pipeline/ceiling)
+    Field("ceiling_pred3d", "bool", ("Q", "H", "W"), optional=True),
     Field("point_xyz", "float32", ("P", 3), optional=True),
     Field("point_gt", "int32", ("P",), optional=True),  # raw label id per GT point, 0 where ignored (opacity filter)
     Field("point_pred", "int32", ("T", "P"), optional=True),  # predicted raw id per class list (attrs class_lists)

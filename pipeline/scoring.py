@@ -38,6 +38,8 @@ class PairScore:
     r2d: lerf2d.Query2DResult
     r3d: lerf3d.Query3DResult
     n_selected: int
+    c2d: lerf2d.Query2DResult | None = None  # the same pair on perfect features (pipeline/ceiling.py)
+    c3d: lerf3d.Query3DResult | None = None
 
 
 def _clean(x):
@@ -57,14 +59,21 @@ def score_pairs(q, cfg: MetricsConfig) -> list[PairScore]:
     cats = q.names("pair_category")
     pf, bp, boxes = q["pair_frame"], q["box_pair"], q["boxes"]
     rel, gt, pred3d, nsel = q.array("relevancy"), q.array("gt"), q.array("pred3d"), q["n_selected"]
+    ceiling = "ceiling_relevancy" in q
     out = []
+
+    def score(r: np.ndarray, p3: np.ndarray, g: CategoryGT, frame: str, c: str):
+        r2 = lerf2d.evaluate_query_2d(np.asarray(r, np.float32), g, protocol=cfg.protocol, mask_thresh=cfg.mask_thresh)
+        return r2, lerf3d.evaluate_query_3d(p3 if p3.any() else None, g.mask, frame, c)
+
     for i, c in enumerate(cats):
         g = CategoryGT(c, np.asarray(gt[i]), boxes[bp == i].astype(np.float64))
-        r2 = lerf2d.evaluate_query_2d(np.asarray(rel[i], np.float32), g, protocol=cfg.protocol,
-                                      mask_thresh=cfg.mask_thresh)
-        p3 = np.asarray(pred3d[i])
-        r3 = lerf3d.evaluate_query_3d(p3 if p3.any() else None, g.mask, frames[pf[i]], c)
-        out.append(PairScore(frames[pf[i]], c, r2, r3, int(nsel[i])))
+        r2, r3 = score(rel[i], np.asarray(pred3d[i]), g, frames[pf[i]], c)
+        c2 = c3 = None
+        if ceiling:
+            c2, c3 = score(q.array("ceiling_relevancy")[i], np.asarray(q.array("ceiling_pred3d")[i]), g,
+                           frames[pf[i]], c)
+        out.append(PairScore(frames[pf[i]], c, r2, r3, int(nsel[i]), c2, c3))
     return out
 
 
@@ -85,6 +94,15 @@ def summary(pairs: list[PairScore], points: dict) -> dict:
     if pairs:
         res["lerf2d"] = lerf2d.summarize([p.r2d for p in pairs]).as_dict()
         res["lerf3d"] = lerf3d.summarize([p.r3d for p in pairs]).as_dict()
+        if all(p.c2d is not None for p in pairs):
+            c2 = lerf2d.summarize([p.c2d for p in pairs]).as_dict()
+            c3 = lerf3d.summarize([p.c3d for p in pairs]).as_dict()
+            res["ceiling"] = {"lerf2d": c2, "lerf3d": c3}
+            ratio = lambda a, b: a / b if b > 0 else float("nan")  # noqa: E731
+            res["of_ceiling"] = {"lerf2d_miou": ratio(res["lerf2d"]["miou"], c2["miou"]),
+                                 "lerf2d_loc_acc": ratio(res["lerf2d"]["loc_acc"], c2["loc_acc"]),
+                                 "lerf3d_miou": ratio(res["lerf3d"]["miou"], c3["miou"]),
+                                 "lerf3d_acc_25": ratio(res["lerf3d"]["acc_25"], c3["acc_25"])}
     if points:
         res["points"] = points
     return _clean(res)

@@ -7,7 +7,7 @@ import numpy as np
 
 from pipeline.cli import StageContext
 from pipeline.embedding import EmbedConfig, make_text_encoder
-from pipeline.evaluation import QueryConfig, answer_frames, classify_points, match_frames
+from pipeline.evaluation import QueryConfig, answer_frames, classify_points, match_frames, oracle_ceiling
 from pipeline.metrics.classes import scannet_classes, scene_classes
 from pipeline.progress import log
 from pipeline.scene import read_objects
@@ -32,7 +32,10 @@ def run(ctx: StageContext) -> None:
     known = set(read_objects(ctx.paths.scene_dir).values()) if objects.is_file() else None
     frames = match_frames(ctx.paths.scene_dir / "label", names, known)
     H, W = views.sizes["H"], views.sizes["W"]
-    answers = answer_frames(model, decoders, text, frames, views["K"], views["w2c"], (H, W), cfg, device)
+    ceiling = None
+    if embed.backend == "oracle" and (ctx.paths.scene_dir / "oracle" / "masks").is_dir() and frames:
+        ceiling = oracle_ceiling(model, views, ctx.paths.scene_dir, frames, text, device)
+    answers = answer_frames(model, decoders, text, frames, views["K"], views["w2c"], (H, W), cfg, device, ceiling)
     lists = []
     if "point_labels" in views:
         if views.attrs["kind"] == "scannet":
@@ -63,7 +66,10 @@ def run(ctx: StageContext) -> None:
         w.write("rgb", cat([a.rgb[None] for a in answers], (0, Hl, Wl, 3), np.uint8))
         w.write("pair_frame", cat(pair_frame, (0,), np.int32))
         w.write("pair_category", [c for a in answers for c in a.categories])
-        w.write("relevancy", cat([a.relevancy for a in answers], (0, len(levels), Hl, Wl), np.float16))
+        w.write("relevancy", cat([a.relevancy for a in answers], (0, len(levels), Hl, Wl), np.float32))
+        if ceiling is not None:
+            w.write("ceiling_relevancy", cat([a.ceiling_relevancy for a in answers], (0, 1, Hl, Wl), np.float32))
+            w.write("ceiling_pred3d", cat([a.ceiling_pred3d for a in answers], (0, Hl, Wl), bool))
         w.write("gt", cat([a.gt for a in answers], (0, Hl, Wl), bool))
         w.write("pred3d", cat([a.pred3d for a in answers], (0, Hl, Wl), bool))
         for k, dt in (("n_selected", np.int32), ("level3d", np.int32), ("max_rel3d", np.float32)):

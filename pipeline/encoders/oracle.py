@@ -2,11 +2,13 @@
 
 Segmenter: one mask per object id in oracle/masks/<stem>.png (uint16, 0 = none), ascending id; there are no
 granularities in an id map, so every level gets the same masks (the same LevelMasks object).
-Text: a deterministic, compositional embedding: the normalised sum of one Gaussian vector per word, each drawn
-from SHAKE-256 of (seed, lower-cased word) — stable across processes, platforms and numpy versions, unlike
-Python's hash() or numpy's bit streams. "red apple" and "green apple" share the "apple" vector.
-Image: each mask gets the text embedding of its object's name (oracle/objects.json), plus optional per-view noise
-(imitating CLIP's view inconsistency), renormalised.
+Text and image: deterministic, compositional embeddings that imitate CLIP's image-text cosine statistics under the
+LERF relevancy (`OracleStats`): an image scores highest with its own name, then with a name sharing its head noun,
+then a shared modifier, and generic words (the canonical negatives) sit closer to every image than an unrelated
+name does, so a phrase naming nothing in the scene has relevancy < 0.5 everywhere. Word vectors come from
+SHAKE-256 of (seed, lower-cased word) — stable across processes, platforms and numpy versions, unlike Python's
+hash() or numpy's bit streams. Image: each mask gets the image feature of its object's name (oracle/objects.json),
+plus optional per-view noise (imitating CLIP's view inconsistency), renormalised.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -42,25 +45,119 @@ def words(text: str) -> list[str]:
     return _WORD.findall(text.lower())
 
 
-class OracleText:
-    """TextEncoder: normalised sum of hash-seeded word vectors. A text without words gets the vector of ""."""
+# The cosine statistics the oracle imitates: OpenCLIP ViT-B/16 image crops against raw-text prompts, as the LERF
+# relevancy sees them (typical values, not a fit): a crop scores ~0.3 with its own name, ~0.2-0.25 with the
+# canonical negatives ("object", "things", ...: generic words sit close to every image), less with an unrelated
+# name, and in between with a name that shares a word -- more if the shared word is the head noun ("green apple"
+# on a red apple) than if it is a modifier ("red mug" on a red apple). At temperature 10 the relevancy is then
+# ~0.75 for the own name, ~0.5 for a shared head noun, ~0.44 for a shared modifier and ~0.38 for anything else.
+@dataclass(frozen=True)
+class OracleStats:
+    """Target image-text cosines (see above). Every image and text vector is built from four orthogonal parts:
+    a modality direction (image or text, which keeps image-image and text-text cosines high, as CLIP's modality
+    gap does), a generic direction e_G shared by both, and the unit semantic vector u(name) of the words."""
 
-    def __init__(self, dim: int = 512, seed: int = 0):
+    own: float = 0.34         # image of "red apple" . text "red apple"
+    unrelated: float = 0.17   # image . a text sharing no word
+    negative: float = 0.23    # image . a generic text ("object", "things", "stuff", "texture")
+    head_weight: float = 0.4  # share of u's squared norm on the head noun (last content word)
+    phrase_weight: float = 0.4  # ... on the whole phrase (only an exact match shares it)
+    image_generic: float = 0.5  # image coefficient on e_G
+    image_semantic: float = 0.5  # image coefficient on u(name)
+
+    @property
+    def modifier_weight(self) -> float:
+        return 1.0 - self.head_weight - self.phrase_weight
+
+    def cos(self, shared: float) -> float:
+        """Image . text when u(image name) . u(text) = shared (1: exact, head_weight: head noun, 0: none)."""
+        return self.unrelated + (self.own - self.unrelated) * shared
+
+
+STATS = OracleStats()
+GENERIC_WORDS = frozenset({"object", "objects", "thing", "things", "stuff", "texture", "textures", "item", "items"})
+STOP_WORDS = frozenset({"a", "an", "the", "of", "with", "in", "on", "and", "or", "for", "to", "at", "by", "from"})
+
+
+class OracleText:
+    """TextEncoder imitating CLIP's cosine statistics (`OracleStats`), deterministic from (seed, words).
+
+    u(phrase) = unit(sqrt(w_p) v[phrase] + sqrt(w_h) v[head] + sqrt(w_m / n_mod) sum v[modifier]) over the content
+    words (stop words dropped; head = the last one; a one-word phrase is just v[word]), with v[.] hash-seeded
+    Gaussian vectors projected off the three shared directions. Text t = c_T e_T + b e_G + g u(phrase), image
+    feature f(name) = c_I e_I + beta e_G + gamma u(name): f . t = beta b + gamma g u(name).u(phrase), where b is
+    larger for phrases made only of generic words (the negatives). `encode_image_names` gives the f's.
+    """
+
+    def __init__(self, dim: int = 512, seed: int = 0, stats: OracleStats = STATS):
+        if dim < 8:
+            raise ValueError(f"oracle dim must be >= 8, got {dim}")
         self.dim = int(dim)
         self.seed = int(seed)
+        self.stats = stats
+        raw = np.stack([self._hash_vec(f"axis:{k}") for k in ("image", "text", "generic")], axis=1)  # [dim, 3]
+        q, _ = np.linalg.qr(raw)
+        self.e_img, self.e_txt, self.e_gen = q[:, 0], q[:, 1], q[:, 2]  # orthonormal [dim] each
+        s = stats
+        self.beta, self.gamma = s.image_generic, s.image_semantic
+        self.b_obj, self.b_neg = s.unrelated / self.beta, s.negative / self.beta
+        self.g = (s.own - s.unrelated) / self.gamma
+        for b in (self.b_obj, self.b_neg):
+            if b * b + self.g * self.g >= 1 or self.beta ** 2 + self.gamma ** 2 >= 1:
+                raise ValueError("OracleStats: the target cosines do not fit in unit vectors")
+
+    def _hash_vec(self, key: str) -> np.ndarray:
+        return hash_normal(f"opengaff-oracle-word:{self.seed}:{key}", self.dim) / np.sqrt(self.dim)
 
     def word_vector(self, word: str) -> np.ndarray:
-        """float64 [dim], N(0, 1/dim) per component (so about unit norm)."""
-        return hash_normal(f"opengaff-oracle-word:{self.seed}:{word}", self.dim) / np.sqrt(self.dim)
+        """float64 [dim], N(0, 1/dim) per component (so about unit norm), off the three shared directions."""
+        v = self._hash_vec(word)
+        for e in (self.e_img, self.e_txt, self.e_gen):
+            v = v - (v @ e) * e
+        return v
+
+    def semantic(self, text: str) -> np.ndarray:
+        """u(text): unit float64 [dim] (see the class docstring)."""
+        ws = words(text)
+        content = [w for w in ws if w not in STOP_WORDS] or ws
+        if not content:
+            return _unit(self.word_vector(""))
+        if len(content) == 1:
+            return _unit(self.word_vector(content[0]))
+        s = self.stats
+        head, mods = content[-1], content[:-1]
+        v = np.sqrt(s.phrase_weight) * _unit(self.word_vector("phrase:" + " ".join(content)))
+        v = v + np.sqrt(s.head_weight) * _unit(self.word_vector(head))
+        for m in mods:
+            v = v + np.sqrt(s.modifier_weight / len(mods)) * _unit(self.word_vector(m))
+        return _unit(v)
+
+    def is_generic(self, text: str) -> bool:
+        ws = [w for w in words(text) if w not in STOP_WORDS]
+        return bool(ws) and all(w in GENERIC_WORDS for w in ws)
 
     def encode_text(self, texts: list[str]) -> np.ndarray:
         out = np.zeros((len(texts), self.dim), np.float32)
         for i, t in enumerate(texts):
-            v = sum((self.word_vector(w) for w in words(t)), start=np.zeros(self.dim))
-            if not words(t) or not np.any(v):
-                v = self.word_vector("")
-            out[i] = v / np.linalg.norm(v)
+            b = self.b_neg if self.is_generic(t) else self.b_obj
+            c = np.sqrt(1.0 - b * b - self.g * self.g)
+            out[i] = _unit(c * self.e_txt + b * self.e_gen + self.g * self.semantic(t))
         return out
+
+    def encode_image_names(self, names: list[str | None]) -> np.ndarray:
+        """Image features f(name) [len, dim] float32; None = a region showing no object (no semantic part)."""
+        out = np.zeros((len(names), self.dim), np.float32)
+        c = np.sqrt(1.0 - self.beta ** 2 - self.gamma ** 2)
+        for i, n in enumerate(names):
+            if n is None:
+                out[i] = _unit(c * self.e_img + self.beta * self.e_gen)
+            else:
+                out[i] = _unit(c * self.e_img + self.beta * self.e_gen + self.gamma * self.semantic(n))
+        return out
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
 
 
 def load_objects(path: str | Path) -> dict[int, str]:
@@ -140,7 +237,7 @@ class OracleImage:
         self.noise_std = float(noise_std)
         self.seed = int(seed)
         ids = sorted(self.objects)
-        emb = self.text.encode_text([self.objects[i] for i in ids])
+        emb = self.text.encode_image_names([self.objects[i] for i in ids])
         self._emb = {i: emb[k] for k, i in enumerate(ids)}
 
     def embed_objects(self, object_ids: np.ndarray, view_index: int) -> np.ndarray:

@@ -74,6 +74,37 @@ class CodebookAttention(nn.Module):
         _init_linear(self.q, g)
         _init_linear(self.k, g)
 
+    @torch.no_grad()
+    def init_nearest_centroid(self, centers: Tensor, sigma2: float, rest: float = 0.01) -> None:
+        """Start Q and K as the soft nearest-centroid rule in LD space: A_j(m) = softmax_j(-|m - c_j|^2 / 2 sigma2).
+
+        Why: Q(m).K(S_j) = m.c_j - |c_j|^2 / 2 (+ a term in m alone, which softmax ignores) needs Q(m) = s [m, 1]
+        in its first d + 1 rows and K(S_j) = [c_j, -|c_j|^2 / 2] there; K is affine in S_j, so its first d + 1
+        rows are the minimum-norm exact solution of those Nc equations (Nc <= D + 1). With s^2 / sqrt(d_h) =
+        1 / sigma2 the logits are the Gaussian assignment's. Randomly initialised attention starts near uniform
+        and mixes every entry; this starts where the codebook came from (each entry = one cluster, c_j its LD
+        centre), and training refines it. The remaining d_h - d - 1 rows keep their random init times `rest`.
+        centers [Nc, d]: the LD centre of each entry; sigma2 > 0.
+        """
+        nc, d = centers.shape
+        if nc != self.n_codes or d != self.d or self.d_h < d + 1:
+            raise ValueError(f"init_nearest_centroid: centers {tuple(centers.shape)}, n_codes {self.n_codes}, "
+                             f"d {self.d}, d_h {self.d_h} (needs d_h >= d + 1)")
+        c = centers.double()                                                            # [Nc, d]
+        target = torch.cat([c, -0.5 * (c * c).sum(1, keepdim=True)], dim=1)             # [Nc, d+1]
+        s1 = torch.cat([self.codebook.double(), torch.ones(nc, 1, dtype=torch.float64)], dim=1)  # [Nc, D+1]
+        sol = torch.linalg.pinv(s1) @ target                                            # [D+1, d+1] min-norm
+        scale = math.sqrt(math.sqrt(self.d_h) / float(sigma2))
+        wq, bq, wk, bk = self.q.weight, self.q.bias, self.k.weight, self.k.bias
+        for t in (wq, bq, wk, bk):
+            t.mul_(rest)
+        wq[:d + 1].zero_()
+        bq[:d + 1].zero_()
+        wq[:d, :d] = scale * torch.eye(d, dtype=wq.dtype)
+        bq[d] = scale
+        wk[:d + 1] = sol[:-1].T.to(wk.dtype)                                            # [d+1, D]
+        bk[:d + 1] = sol[-1].to(bk.dtype)                                               # [d+1]
+
     def values(self) -> Tensor:
         """V(S): row-normalised codebook [Nc, D] (unit rows, so |L_hat| <= 1)."""
         return F.normalize(self.codebook, dim=-1)

@@ -52,6 +52,7 @@ class Stage2Config:
     lr_codebook: float = 1.0e-3       # Adam lr of the codebook S
     lambda_entropy: float = 0.001
     codebook_init: Literal["kmeans", "random"] = "kmeans"   # random: seeded unit-Gaussian rows, same size
+    attention_init: Literal["centroids", "random"] = "centroids"  # Q/K start as nearest-centroid (see _centers)
     decoder: Literal["attention", "mlp"] = "attention"      # mlp: the "w/o attention" ablation
     mlp_hidden: int = 256
     pool_per_view: int = 65536        # masked pixels kept per view in the training pool (PixelPoolBuilder)
@@ -76,6 +77,8 @@ class Stage2Config:
             raise ParamError(f"lambda_entropy: must be >= 0, got {self.lambda_entropy}")
         if self.codebook_init not in ("kmeans", "random"):
             raise ParamError(f"codebook_init: expected 'kmeans' or 'random', got {self.codebook_init!r}")
+        if self.attention_init not in ("centroids", "random"):
+            raise ParamError(f"attention_init: expected 'centroids' or 'random', got {self.attention_init!r}")
         if self.decoder not in ("attention", "mlp"):
             raise ParamError(f"decoder: expected 'attention' or 'mlp', got {self.decoder!r}")
         if self.ckpt_every % self.log_every:
@@ -256,6 +259,29 @@ def _build(cfg: Stage2Config, d: int, D: int, codebook: np.ndarray, seed: int) -
     return CodebookAttention(d, D, codebook.shape[0], cfg.d_h, codebook_init=init, seed=seed)
 
 
+@torch.no_grad()
+def centroid_init(ld: Tensor, target: Tensor, codebook: Tensor, top: int = 16) -> tuple[Tensor, float]:
+    """The LD centre of every codebook entry and the within-cluster variance per LD dimension, from the pool.
+
+    ld [P, d] rendered LD pixels, target [P, D] their CLIP features, codebook [Nc, D]. Each pixel belongs to the
+    entry its target is most cosine-similar to (the k-means assignment); an entry's centre is the mean LD of its
+    pixels (an entry no pixel belongs to: of the `top` pixels most similar to it). sigma2 = mean squared distance
+    to the own centre / d, floored at 1e-6 of the centres' spread.
+    """
+    sim = F.normalize(target.float(), dim=-1) @ F.normalize(codebook.float(), dim=-1).T  # [P, Nc]
+    own = sim.argmax(dim=1)                                                          # [P]
+    nc, d = codebook.shape[0], ld.shape[1]
+    x = ld.float()
+    sums = torch.zeros(nc, d, dtype=torch.float64, device=ld.device).index_add_(0, own, x.double())
+    cnt = torch.bincount(own, minlength=nc)                                          # [Nc]
+    centers = (sums / cnt.clamp_min(1)[:, None]).float()                             # [Nc, d]
+    for j in (cnt == 0).nonzero()[:, 0].tolist():
+        centers[j] = x[sim[:, j].topk(min(top, x.shape[0])).indices].mean(0)
+    within = float(((x - centers[own]) ** 2).sum(1).mean()) / d
+    spread = float(((centers - centers.mean(0)) ** 2).sum(1).mean()) / d
+    return centers, max(within, 1e-6 * spread, 1e-12)
+
+
 def _optimizer(module: Decoder, cfg: Stage2Config, device: torch.device, capturable: bool = False
                ) -> torch.optim.Adam:
     if isinstance(module, CodebookAttention):
@@ -370,6 +396,11 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
     seed = cfg.seed + 1009 * li
     d, D = level.ld.shape[1], feats.shape[1]
     module = _build(cfg, d, D, codebook, seed).to(device).train()
+    ld = torch.from_numpy(level.ld).to(device)                                     # [P, d] fp16
+    row = torch.from_numpy(level.row).to(device)                                   # [P] int32
+    if isinstance(module, CodebookAttention) and cfg.attention_init == "centroids":
+        centers, sigma2 = centroid_init(ld, feats[row.long()], module.codebook.detach())
+        module.init_nearest_centroid(centers, sigma2)
     graphed = cfg.cuda_graph and device.type == "cuda"
     opt = _optimizer(module, cfg, device, capturable=graphed)
     gen = torch.Generator(device=device).manual_seed(seed)
@@ -391,8 +422,6 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
             step, curve_rows = int(st["step"]), [r for r in st["curves"].tolist()]
             log(f"[stage2:{level.name}] resumed from {ckpt} at iteration {step}")
 
-    ld = torch.from_numpy(level.ld).to(device)                                     # [P, d] fp16
-    row = torch.from_numpy(level.row).to(device)                                   # [P] int32
     B, lam = cfg.n_pixels, cfg.lambda_entropy
     window = torch.zeros(cfg.log_every, 5, dtype=torch.float64, device=device)     # [n, cos l1 ent loss cosval]
     w0, wn, start = step, 0, step
