@@ -13,7 +13,7 @@ import pycolmap
 
 from pipeline.errors import ParamError
 from pipeline.progress import log, track
-from pipeline.synth.config import SynthConfig
+from pipeline.synth.config import OMIT_IF_DEFAULT, SynthConfig
 from pipeline.synth.geometry import SceneGeometry
 from pipeline.synth.io import atomic_dir, write_jpg, write_json, write_png
 from pipeline.synth.labels import frame_objects
@@ -120,7 +120,7 @@ def write_lerf_scene(out_dir: Path, cfg: SynthConfig, workers: int = 1) -> Synth
     if cfg.kind != "lerf":
         raise ParamError(f"synth config field 'kind': write_lerf_scene needs 'lerf', got {cfg.kind!r}")
     out_dir = Path(out_dir)
-    scene = build_scene(cfg.objects)
+    scene = build_scene(cfg.objects, cfg.layout)
     cams = lerf_cameras(cfg)
     budgets = point_budgets(cfg.n_points, cfg.n_views)
     rng = np.random.default_rng([cfg.seed, 2])
@@ -180,7 +180,11 @@ def scene_description(cfg: SynthConfig, scene: SceneGeometry, extra: dict | None
         objs.append({"id": oid, "name": name,
                      "primitives": [{"kind": p.kind, "center": list(p.center), "size": list(p.size),
                                      "rgb": list(p.material.rgb), "pattern": p.material.pattern} for p in prims]})
-    d = {"generator": "pipeline.synth", "format_version": 1, "config": asdict(cfg),
+    conf = asdict(cfg)
+    for name in OMIT_IF_DEFAULT:
+        if conf[name] == SynthConfig.__dataclass_fields__[name].default:
+            del conf[name]
+    d = {"generator": "pipeline.synth", "format_version": 1, "config": conf,
          "label_frames": list(cfg.label_frames()) if cfg.kind == "lerf" else [],
          "camera": {"model": "PINHOLE", "width": cfg.width, "height": cfg.height, "fx": K[0, 0], "fy": K[1, 1],
                     "cx": K[0, 2], "cy": K[1, 2], "convention": "OpenCV, w2c = COLMAP cam_from_world"},
