@@ -79,10 +79,12 @@ stage1:  # paper: 30k iterations, appearance only for the first 15k, then jointl
   sh_degree: 3
   sh_degree_interval: 1000
   lambda_ld: 0.01
+  lambda_sem_alpha: 0.01
   ssim_lambda: 0.2
   pe_freqs: 10
   field_width: 128
   field_layers: 3
+  field_contract: true
   levels: [s, m, l]
   ld_dim: 16
   batch_size: 1
@@ -105,9 +107,12 @@ stage2:  # paper: 10k iterations, 32,768 sampled pixels, d_h 128, lambda_entropy
   ckpt_every: 1000
 
 query:
-  selection:
+  selection:  # pipeline/query.py Selection3DConfig; gap and no_match measured in BENCHMARKS.md ("Right answers")
+    rule: gap
+    gap: 0.15
     tau: 0.6
-    min_relevancy: 0.5
+    no_match: 0.5
+    min_support: 0.01
     min_opacity: null
     level: null
   alpha_thresh: 0.7

@@ -93,6 +93,7 @@ class FrameAnswer:
     n_selected: np.ndarray  # int32 [Q]
     level3d: np.ndarray  # int32 [Q]
     max_rel3d: np.ndarray  # float32 [Q]
+    matched: np.ndarray  # bool [Q]: the no-match rule did not fire (pipeline.query.Selection3DConfig.no_match)
     ceiling_relevancy: np.ndarray | None = None  # float32 [Q, 1, H, W] of perfect per-pixel features
     ceiling_pred3d: np.ndarray | None = None  # bool [Q, H, W] of the perfect per-Gaussian labels
 
@@ -108,19 +109,57 @@ class Ceiling:
     text: object
 
 
+class SceneQuerier:
+    """Text queries on one trained scene: the one place `query` and `ask` compute relevancy, selections and the
+    no-match rule. m_i depends on the (frozen) Gaussians only, so it is computed once; every view rasterizes
+    these codes (the same LD maps as render_ld, which would rerun the field MLP per view and level)."""
+
+    @torch.no_grad()
+    def __init__(self, model, decoders, text, cfg: QueryConfig, device):
+        self.model, self.decoders, self.text, self.cfg, self.device = model, decoders, text, cfg, device
+        g = self.g = model.gaussians
+        self.neg = torch.as_tensor(text.encode_text(list(cfg.negatives)), device=device)  # [J, D]
+        self.m_nld = gaussian_ld_features(g, model.field)  # [N, L, d]
+        self.m = self.m_nld.permute(1, 0, 2).contiguous()  # [L, N, d]
+        self.scales, self.opac = torch.exp(g["scales"]), torch.sigmoid(g["opacities"])
+        sup = model.sem_support
+        self.support = sup if sup is not None else torch.full_like(self.opac, float("inf"))  # old store: all
+
+    def encode(self, texts: list[str]) -> torch.Tensor:
+        return torch.as_tensor(self.text.encode_text(texts), device=self.device)  # [Q, D]
+
+    @torch.no_grad()
+    def select(self, pos: torch.Tensor):
+        """3D: Selection3D of unit texts pos [Q, D] (pipeline.query.select_gaussians: candidates, no match)."""
+        rel3d = gaussian_relevancy(self.m, self.decoders, pos, self.neg, self.cfg.temperature)  # [L, N, Q]
+        return select_gaussians(rel3d, self.cfg.selection, self.opac, self.support)
+
+    @torch.no_grad()
+    def maps(self, pos: torch.Tensor, Kv: torch.Tensor, vm: torch.Tensor, W: int, H: int) -> torch.Tensor:
+        """2D: relevancy [L, Q, H, W] float32 of one view (Kv [1, 3, 3], vm [1, 4, 4])."""
+        ld = render_ld_levels(self.g, self.m_nld, Kv, vm, W, H)[0]  # [L, H, W, d], every level in one raster call
+        return relevancy_maps(ld, self.decoders, pos, self.neg, self.cfg.temperature)
+
+    @torch.no_grad()
+    def mask(self, selected: torch.Tensor, Kv: torch.Tensor, vm: torch.Tensor, W: int, H: int) -> torch.Tensor:
+        """The selected Gaussians alone, rendered with their own opacity: alpha > alpha_thresh -> bool [H, W]."""
+        g = self.g
+        return render_selection_mask(g["means"], g["quats"], self.scales, self.opac, selected, vm[0], Kv[0], W, H,
+                                     self.cfg.alpha_thresh)
+
+    @torch.no_grad()
+    def rgb(self, Kv: torch.Tensor, vm: torch.Tensor, W: int, H: int) -> np.ndarray:
+        img, _ = render_rgb(self.g, Kv, vm, W, H)
+        return (img[0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
+
+
 @torch.no_grad()
 def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray, w2c: np.ndarray,
                   view_hw: tuple[int, int], cfg: QueryConfig, device,
                   ceiling: Ceiling | None = None) -> list[FrameAnswer]:
     """2D relevancy (per level) and the 3D selection rendered to a mask, for every (frame, category); with
     `ceiling`, the same protocol on perfect features beside them."""
-    g = model.gaussians
-    neg = torch.as_tensor(text.encode_text(list(cfg.negatives)), device=device)  # [J, D]
-    # m_i depends on the (frozen) Gaussians only: computed once, every frame rasterizes these codes (the same
-    # LD maps as render_ld, which would rerun the field MLP per frame and level)
-    m_nld = gaussian_ld_features(g, model.field)  # [N, L, d]
-    m = m_nld.permute(1, 0, 2).contiguous()  # [L, N, d]
-    scales, opac = torch.exp(g["scales"]), torch.sigmoid(g["opacities"])
+    sq = SceneQuerier(model, decoders, text, cfg, device)
     out = []
     with Progress(len(frames), "query frames", unit="frames") as prog:
         for fr in frames:
@@ -128,32 +167,27 @@ def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray,
             Kv = torch.as_tensor(scale_K(K[fr.view], W / view_hw[1], H / view_hw[0]), device=device)[None]
             vm = torch.as_tensor(w2c[fr.view], device=device)[None]
             cats = [c.category for c in fr.labels.categories]
-            pos = torch.as_tensor(text.encode_text(cats), device=device)  # [Q, D]
-            rgb, _ = render_rgb(g, Kv, vm, W, H)
-            ld = render_ld_levels(g, m_nld, Kv, vm, W, H)[0]  # [L, H, W, d], every level in one raster call
-            rel2d = relevancy_maps(ld, decoders, pos, neg, cfg.temperature)  # [L, Q, H, W]
-            rel3d = gaussian_relevancy(m, decoders, pos, neg, cfg.temperature)  # [L, N, Q]
-            sel = select_gaussians(rel3d, cfg.selection, opac)
-            pred = torch.stack([render_selection_mask(g["means"], g["quats"], scales, opac, sel.selected[q], vm[0],
-                                                      Kv[0], W, H, cfg.alpha_thresh) for q in range(len(cats))])
+            pos = sq.encode(cats)  # [Q, D]
+            rel2d = sq.maps(pos, Kv, vm, W, H)  # [L, Q, H, W]
+            sel = sq.select(pos)
+            pred = torch.stack([sq.mask(sel.selected[q], Kv, vm, W, H) for q in range(len(cats))])
             ceil_rel = ceil_pred = None
             if ceiling is not None:
                 fi = len(out)
-                ceil_rel = perfect_relevancy(ceiling.id_maps[fi], ceiling.objects, ceiling.text, pos, neg,
+                ceil_rel = perfect_relevancy(ceiling.id_maps[fi], ceiling.objects, ceiling.text, pos, sq.neg,
                                              cfg.temperature)[:, None].cpu().numpy()  # [Q, 1, H, W]
-                lab = ceiling.labels.to(g["means"].device)
-                ceil_pred = np.stack([render_selection_mask(
-                    g["means"], g["quats"], scales, opac,
-                    torch.isin(lab, torch.as_tensor(category_ids(ceiling.objects, c), dtype=lab.dtype,
-                                                    device=lab.device)),
-                    vm[0], Kv[0], W, H, cfg.alpha_thresh).cpu().numpy() for c in cats])  # [Q, H, W]
+                lab = ceiling.labels.to(device)
+                ceil_pred = np.stack([sq.mask(torch.isin(lab, torch.as_tensor(
+                    category_ids(ceiling.objects, c), dtype=lab.dtype, device=lab.device)), Kv, vm, W, H).cpu().numpy()
+                    for c in cats])  # [Q, H, W]
             out.append(FrameAnswer(
-                rgb=(rgb[0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy(), categories=cats,
+                rgb=sq.rgb(Kv, vm, W, H), categories=cats,
                 relevancy=rel2d.permute(1, 0, 2, 3).cpu().numpy().astype(np.float32),
                 gt=np.stack([c.mask for c in fr.labels.categories]).astype(bool), pred3d=pred.cpu().numpy(),
                 n_selected=sel.selected.sum(1).cpu().numpy().astype(np.int32),
                 level3d=sel.level.cpu().numpy().astype(np.int32),
                 max_rel3d=sel.max_relevancy.cpu().numpy().astype(np.float32),
+                matched=sel.matched.cpu().numpy().astype(bool),
                 ceiling_relevancy=ceil_rel, ceiling_pred3d=ceil_pred))
             prog.update(1)
     return out

@@ -89,6 +89,12 @@ def ld_loss_terms(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor)
     return loss, mean_cos
 
 
+def sem_alpha_loss(alpha: torch.Tensor, covered: torch.Tensor) -> torch.Tensor:
+    """Mean |alpha_s - covered| over all pixels: the rendered semantic alpha [..., 1] against the mask coverage
+    [...] (1 where some mask covers the pixel, 0 elsewhere)."""
+    return (alpha[..., 0] - covered.to(alpha.dtype)).abs().mean()
+
+
 def mask_contrastive_loss(feats: torch.Tensor, ids: torch.Tensor, valid: torch.Tensor,
                           temperature: float = 0.1) -> torch.Tensor:
     """Supervised-contrastive loss (Khosla et al. 2020) over mask identities: the "w/o LD supervision" term.

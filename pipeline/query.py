@@ -112,26 +112,36 @@ def classify_gaussians(m: Tensor, module: Decoder, class_text: Tensor, fast: boo
 # ------------------------------------------------------------------------------------------ 3D selection
 @dataclass(frozen=True)
 class Selection3DConfig:
-    """Which Gaussians answer a text query (VALA's LERF-3D rule plus an absolute guard).
+    """Which Gaussians answer a text query, and when the answer is "nothing".
 
-    Per query: level = the level whose (opacity-filtered) Gaussians reach the largest relevancy (or the fixed
-    `level`); on that level u = min-max normalised relevancy over the candidate Gaussians and a Gaussian is
-    selected iff clip(2u - 1, 0, 1) > tau AND raw relevancy > min_relevancy (so a query that matches nothing --
-    every relevancy <= 0.5, i.e. no Gaussian prefers the text over a negative -- selects nothing) AND opacity >
-    min_opacity. Candidates are the Gaussians passing the opacity filter. VALA's kNN smoothing of relevancy is not
-    applied.
+    Candidates: Gaussians semantic supervision reached (support > min_support: their summed semantic blending
+    weight on masked training pixels, stage 1's `sem_support`) and, if set, opacity > min_opacity.
+    Level: per query, the level whose candidates reach the largest relevancy (or the fixed `level`).
+    No match: the query matches iff its best candidate's relevancy exceeds `no_match` (0.5: some Gaussian prefers
+    the text over every canonical negative); otherwise nothing is selected, in 3D and in 2D.
+    Rule: "gap" selects the candidates within `gap` of the best candidate's relevancy; "minmax" is VALA's
+    clip(2u - 1, 0, 1) > tau on the min-max normalised relevancy u. Both also need relevancy > no_match.
     """
 
-    tau: float = 0.6                      # VALA scripts/eval_lerf_ovs_3d.sh
-    min_relevancy: float | None = 0.5     # None: no absolute guard (pure VALA rule)
-    min_opacity: float | None = None      # e.g. 0.1 (a Dr.Splat fork); None: all Gaussians are candidates
-    level: int | None = None              # None: per query, the level with the largest max relevancy
+    rule: str = "gap"
+    gap: float = 0.15
+    tau: float = 0.6                      # rule "minmax" (VALA scripts/eval_lerf_ovs_3d.sh)
+    no_match: float = 0.5
+    min_support: float | None = 0.01      # None: every Gaussian is a candidate
+    min_opacity: float | None = None
+    level: int | None = None
 
     def validate(self) -> None:
+        if self.rule not in ("gap", "minmax"):
+            raise ParamError(f"rule: must be 'gap' or 'minmax', got {self.rule!r}")
+        if not 0.0 < self.gap < 1.0:
+            raise ParamError(f"gap: must be in (0, 1), got {self.gap}")
         if not 0.0 <= self.tau < 1.0:
             raise ParamError(f"tau: must be in [0, 1), got {self.tau}")
-        if self.min_relevancy is not None and not 0.0 <= self.min_relevancy < 1.0:
-            raise ParamError(f"min_relevancy: must be in [0, 1) or null, got {self.min_relevancy}")
+        if not 0.0 <= self.no_match < 1.0:
+            raise ParamError(f"no_match: must be in [0, 1), got {self.no_match}")
+        if self.min_support is not None and not self.min_support >= 0.0:
+            raise ParamError(f"min_support: must be >= 0 or null, got {self.min_support}")
         if self.min_opacity is not None and not 0.0 <= self.min_opacity < 1.0:
             raise ParamError(f"min_opacity: must be in [0, 1) or null, got {self.min_opacity}")
         if self.level is not None and self.level < 0:
@@ -142,19 +152,32 @@ class Selection3DConfig:
 class Selection3D:
     selected: Tensor        # bool [Q, N]
     level: Tensor           # int64 [Q] level used per query
-    max_relevancy: Tensor   # float32 [Q] largest candidate relevancy on that level
+    max_relevancy: Tensor   # float32 [Q] largest candidate relevancy on that level (-inf: no candidate)
+    matched: Tensor         # bool [Q] max_relevancy > no_match
 
 
-@torch.no_grad()
-def select_gaussians(rel: Tensor, cfg: Selection3DConfig, opacities: Tensor | None = None) -> Selection3D:
-    """rel [L, N, Q] (gaussian_relevancy), opacities [N] in [0, 1] (needed iff cfg.min_opacity) -> Selection3D."""
-    cfg.validate()
-    L, N, Q = rel.shape
-    cand = torch.ones(N, dtype=torch.bool, device=rel.device)                       # [N]
+def candidates(n: int, cfg: Selection3DConfig, opacities: Tensor | None = None, support: Tensor | None = None,
+               device=None) -> Tensor:
+    """bool [N]: the Gaussians a query may select (see Selection3DConfig)."""
+    cand = torch.ones(n, dtype=torch.bool, device=device)
+    if cfg.min_support is not None:
+        if support is None:
+            raise ValueError("Selection3DConfig.min_support is set but no semantic support was given")
+        cand &= support.reshape(n).to(cand.device) > cfg.min_support
     if cfg.min_opacity is not None:
         if opacities is None:
             raise ValueError("Selection3DConfig.min_opacity is set but no opacities were given")
-        cand = opacities.reshape(N).to(rel.device) > cfg.min_opacity
+        cand &= opacities.reshape(n).to(cand.device) > cfg.min_opacity
+    return cand
+
+
+@torch.no_grad()
+def select_gaussians(rel: Tensor, cfg: Selection3DConfig, opacities: Tensor | None = None,
+                     support: Tensor | None = None) -> Selection3D:
+    """rel [L, N, Q] (gaussian_relevancy), opacities [N] in [0, 1], support [N] -> Selection3D."""
+    cfg.validate()
+    L, N, Q = rel.shape
+    cand = candidates(N, cfg, opacities, support, rel.device)                      # [N]
     neg_inf = torch.tensor(float("-inf"), device=rel.device)
     r_c = torch.where(cand[None, :, None], rel, neg_inf)                           # [L, N, Q]
     mx_lq = r_c.amax(dim=1)                                                         # [L, Q]
@@ -166,14 +189,15 @@ def select_gaussians(rel: Tensor, cfg: Selection3DConfig, opacities: Tensor | No
         level = mx_lq.argmax(dim=0)                                                 # [Q] first max on ties
     r = rel.permute(2, 0, 1)[torch.arange(Q, device=rel.device), level]            # [Q, N]
     mx = torch.where(cand[None], r, neg_inf).amax(dim=1, keepdim=True)             # [Q, 1]
-    mn = torch.where(cand[None], r, -neg_inf).amin(dim=1, keepdim=True)            # [Q, 1]
-    u = (r - mn) / (mx + 1e-9 - mn)                                                 # [Q, N]
-    sel = ((2.0 * u - 1.0).clamp(0.0, 1.0) > cfg.tau) & cand[None]
-    if cfg.min_relevancy is not None:
-        sel &= r > cfg.min_relevancy
-    if not bool(cand.any()):
-        sel = torch.zeros_like(sel)
-    return Selection3D(sel, level, mx.squeeze(1).float())
+    if cfg.rule == "gap":
+        sel = r >= mx - cfg.gap
+    else:
+        mn = torch.where(cand[None], r, -neg_inf).amin(dim=1, keepdim=True)        # [Q, 1]
+        u = (r - mn) / (mx + 1e-9 - mn)                                             # [Q, N]
+        sel = (2.0 * u - 1.0).clamp(0.0, 1.0) > cfg.tau
+    matched = mx.squeeze(1) > cfg.no_match                                          # [Q]
+    sel = sel & cand[None] & (r > cfg.no_match) & matched[:, None]
+    return Selection3D(sel, level, mx.squeeze(1).float(), matched)
 
 
 # ------------------------------------------------------------------------------------------ rendering

@@ -68,6 +68,8 @@ STAGE1 = Schema("stage1", 1, (
     Field("sem_opacities", "float32", ("N",)),  # logits of the separate semantic opacity
     # feature_source = per_gaussian ("w/o GFF"): each Gaussian's own LD features, and then no field.* arrays
     Field("ld_features", "float32", ("N", "L", "d"), optional=True),
+    # summed semantic blending weight of each Gaussian on masked training pixels (which ones supervision reached)
+    Field("sem_support", "float32", ("N",), optional=True),
 ), attrs=("scene", "levels", "scene_scale"), prefixes=("field.",))  # field.<name>: the feature field's weights
 
 STAGE2 = Schema("stage2", 1, (
@@ -87,6 +89,7 @@ QUERY = Schema("query", 2, (
     Field("n_selected", "int32", ("Q",)),
     Field("level3d", "int32", ("Q",)),
     Field("max_rel3d", "float32", ("Q",)),
+    Field("matched", "bool", ("Q",)),  # the no-match rule did not fire: False -> empty answers in 2D and 3D
     Field("boxes", "float32", ("B", 4)),  # x1 y1 x2 y2 of every GT box, box_pair = its pair
     Field("box_pair", "int32", ("B",)),
     Field("ceiling_relevancy", "float32", ("Q", 1, "H", "W"), optional=True),  # perfect features (pipeline/ceiling)

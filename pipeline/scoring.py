@@ -62,13 +62,16 @@ def score_pairs(q, cfg: MetricsConfig) -> list[PairScore]:
     ceiling = "ceiling_relevancy" in q
     out = []
 
-    def score(r: np.ndarray, p3: np.ndarray, g: CategoryGT, frame: str, c: str):
-        r2 = lerf2d.evaluate_query_2d(np.asarray(r, np.float32), g, protocol=cfg.protocol, mask_thresh=cfg.mask_thresh)
+    matched = q["matched"]
+
+    def score(r: np.ndarray, p3: np.ndarray, g: CategoryGT, frame: str, c: str, ok: bool = True):
+        r2 = lerf2d.evaluate_query_2d(np.asarray(r, np.float32), g, protocol=cfg.protocol, mask_thresh=cfg.mask_thresh,
+                                      matched=ok)
         return r2, lerf3d.evaluate_query_3d(p3 if p3.any() else None, g.mask, frame, c)
 
     for i, c in enumerate(cats):
         g = CategoryGT(c, np.asarray(gt[i]), boxes[bp == i].astype(np.float64))
-        r2, r3 = score(rel[i], np.asarray(pred3d[i]), g, frames[pf[i]], c)
+        r2, r3 = score(rel[i], np.asarray(pred3d[i]), g, frames[pf[i]], c, bool(matched[i]))
         c2 = c3 = None
         if ceiling:
             c2, c3 = score(q.array("ceiling_relevancy")[i], np.asarray(q.array("ceiling_pred3d")[i]), g,

@@ -19,13 +19,15 @@ class Stage1Model:
     field: torch.nn.Module
     levels: tuple[str, ...]
     scene_scale: float
+    sem_support: torch.Tensor | None = None  # float32 [N] (stage1.semantic_support); None in older stores
 
 
 def load_stage1(path, device) -> Stage1Model:
     s = open_store(path, STAGE1)
-    arrays = {f.name: s[f.name] for f in STAGE1.fields if not f.optional or f.name in s}
+    arrays = {f.name: s[f.name] for f in STAGE1.fields if (not f.optional or f.name in s) and f.name != "sem_support"}
     g, f = load_stage1_model(arrays, s.prefixed("field."), device=device, source=str(path))
-    return Stage1Model(g, f, tuple(s.attrs["levels"]), float(s.attrs["scene_scale"]))
+    sup = torch.as_tensor(s["sem_support"], device=device) if "sem_support" in s else None
+    return Stage1Model(g, f, tuple(s.attrs["levels"]), float(s.attrs["scene_scale"]), sup)
 
 
 def decoder_states_to_arrays(states: dict[str, DecoderState]) -> tuple[dict[str, np.ndarray], dict]:

@@ -72,7 +72,7 @@ def run(ctx: StageContext) -> None:
             w.write("ceiling_pred3d", cat([a.ceiling_pred3d for a in answers], (0, Hl, Wl), bool))
         w.write("gt", cat([a.gt for a in answers], (0, Hl, Wl), bool))
         w.write("pred3d", cat([a.pred3d for a in answers], (0, Hl, Wl), bool))
-        for k, dt in (("n_selected", np.int32), ("level3d", np.int32), ("max_rel3d", np.float32)):
+        for k, dt in (("n_selected", np.int32), ("level3d", np.int32), ("max_rel3d", np.float32), ("matched", bool)):
             w.write(k, cat([getattr(a, k) for a in answers], (0,), dt))
         w.write("boxes", cat(boxes, (0, 4), np.float32))
         w.write("box_pair", cat(box_pair, (0,), np.int32))

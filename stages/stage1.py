@@ -55,6 +55,8 @@ def run(ctx: StageContext) -> None:
             w.write(k, a)
         for k, a in sorted(res.field_state.items()):
             w.write(f"field.{k}", a)
+        if res.sem_support is not None:
+            w.write("sem_support", res.sem_support)
     g = res.gaussians
     write_gaussian_ply(ctx.paths.artifacts / "stage1.ply", g["means"], g["quats"], g["scales"], g["opacities"],
                        g["sh0"], g["shN"])

@@ -197,8 +197,12 @@ class Query2DResult:
 
 
 def evaluate_query_2d(relevancy_levels: np.ndarray | torch.Tensor, gt: CategoryGT,
-                      protocol: Protocol2D = "langsplat", mask_thresh: float = MASK_THRESH) -> Query2DResult:
-    """Score one query: relevancy_levels float32 [L, H, W] (raw LERF relevancy per level) against its GT."""
+                      protocol: Protocol2D = "langsplat", mask_thresh: float = MASK_THRESH,
+                      matched: bool = True) -> Query2DResult:
+    """Score one query: relevancy_levels float32 [L, H, W] (raw LERF relevancy per level) against its GT.
+
+    matched=False: the query's no-match rule fired (pipeline.query), so the answer is an empty mask and no
+    localization point: IoU 0 and a miss (the peers' protocol always answers; ours may say "nothing")."""
     _check_protocol(protocol)
     rel = _as_f32(relevancy_levels)
     if rel.ndim == 2:
@@ -221,6 +225,11 @@ def evaluate_query_2d(relevancy_levels: np.ndarray | torch.Tensor, gt: CategoryG
         loc_pts.append(localization_candidates(filt))
     level = int(np.argmax(np.asarray(scores, dtype=np.float32)))      # first max on ties, like torch/np argmax
     loc_level = int(np.argmax(np.asarray(loc_scores, dtype=np.float32)))
+    if not matched:
+        empty = np.zeros_like(masks[level])
+        return Query2DResult(category=gt.category, iou=0.0, level=level, hit=False, loc_level=loc_level,
+                             ious=tuple(0.0 for _ in ious), level_scores=tuple(scores), loc_scores=tuple(loc_scores),
+                             loc_points=np.zeros((0, 2), np.int64), pred_mask=empty)
     return Query2DResult(category=gt.category, iou=ious[level], level=level,
                          hit=candidates_hit(loc_pts[loc_level], gt.boxes), loc_level=loc_level,
                          ious=tuple(ious), level_scores=tuple(scores), loc_scores=tuple(loc_scores),

@@ -1,11 +1,13 @@
 """The Gaussian Feature Field m_i = F(phi(mu_i), c_i) (paper eq. 1): semantics as a function of geometry + colour.
 
 Design notes (why, not what):
-- Means are normalised into the scene's bounding box before the Fourier encoding, so the encoding's frequencies
-  mean the same thing in every scene (NeRF encodes points in [-1, 1]). The box is a *robust* one (1st..99th
-  percentile per axis, padded by 5% of its size) set from the Gaussians when the joint phase starts, so a few
-  floaters far away do not squeeze the scene into a corner of the encoding; points outside are clamped to the
-  box. The box is a buffer, so it travels in the state dict and a reloaded field encodes exactly as in training.
+- Means are normalised into [-1, 1]^3 before the Fourier encoding, so the encoding's frequencies mean the same
+  thing in every scene (NeRF encodes points in [-1, 1]). By default (contract) a cube holding the middle half of
+  the Gaussians maps linearly onto the middle of that range and everything outside is contracted into the rest
+  (mip-NeRF 360): on a table scene a 1st..99th-percentile box spanned the whole 7 m floor, so the 1 m of table
+  with every object got 1/7 of the encoding and small objects blurred into their neighbours. contract=False is
+  the earlier robust box (points outside clamped). Box and mode are buffers, so they travel in the state dict
+  and a reloaded field encodes exactly as in training.
 - Inputs (means and the SH-DC colour) are detached: the field must not drag geometry/appearance around through
   the high-frequency encoding (that would make positions chase semantics). Geometry still receives L_LD
   gradients through the semantic rasterization, where the Gaussians' shapes decide which pixels they cover.
@@ -51,7 +53,8 @@ class FourierEncoding(nn.Module):
 class GaussianFeatureField(nn.Module):
     """MLP decoder F: [phi(norm(mu)), rgb] -> L levels x d LD channels; `layers` Linear layers, ReLU between."""
 
-    def __init__(self, n_freqs: int = 10, width: int = 128, layers: int = 3, n_levels: int = 3, dim: int = 16):
+    def __init__(self, n_freqs: int = 10, width: int = 128, layers: int = 3, n_levels: int = 3, dim: int = 16,
+                 contract: bool = True):
         super().__init__()
         if layers < 2:
             raise ValueError("GaussianFeatureField needs at least 2 layers")
@@ -62,13 +65,24 @@ class GaussianFeatureField(nn.Module):
         self.register_buffer("bbox_min", -torch.ones(3))
         self.register_buffer("bbox_max", torch.ones(3))
         self.register_buffer("out_shape", torch.tensor([self.n_levels, self.dim], dtype=torch.int64))
+        self.register_buffer("contract", torch.tensor(bool(contract)))
 
     @torch.no_grad()
     def set_bounds(self, means: torch.Tensor, q: float = 0.01, pad: float = 0.05) -> None:
-        """Robust box: per-axis q / 1-q quantiles of the means, padded by `pad` of its extent (sort-based, so it
-        works for any N, unlike torch.quantile)."""
-        srt = torch.sort(means.detach().float(), dim=0).values  # [N, 3]
-        n = len(srt)
+        """The encoding's box. contract = False: per-axis q / 1-q quantiles of the means, padded by `pad` of its
+        extent. contract = True: a cube around the per-axis median whose half-size is the median Chebyshev
+        distance of the means to it, times (1 + pad): half of the Gaussians fall inside and get the linear
+        half of the encoding's range (see `normalise`). Sort-based, so it works for any N (torch.quantile
+        does not)."""
+        x = means.detach().float()
+        n = len(x)
+        srt = torch.sort(x, dim=0).values  # [N, 3]
+        if bool(self.contract):
+            c = srt[(n - 1) // 2]  # [3] per-axis median
+            r = torch.sort((x - c).abs().amax(dim=1)).values[(n - 1) // 2].clamp_min(1e-6) * (1.0 + pad)
+            self.bbox_min.copy_(c - r)
+            self.bbox_max.copy_(c + r)
+            return
         lo = srt[int(math.floor(q * (n - 1)))]
         hi = srt[int(math.ceil((1.0 - q) * (n - 1)))]
         ext = (hi - lo).clamp_min(1e-6)
@@ -76,9 +90,15 @@ class GaussianFeatureField(nn.Module):
         self.bbox_max.copy_(hi + pad * ext)
 
     def normalise(self, means: torch.Tensor) -> torch.Tensor:
-        """World means -> [-1, 1]^3 inside the robust box (clamped outside)."""
-        x = 2.0 * (means - self.bbox_min) / (self.bbox_max - self.bbox_min) - 1.0
-        return x.clamp(-1.0, 1.0)  # [N, 3]
+        """World means -> [-1, 1]^3. contract = False: linear inside the box, clamped outside. contract = True
+        (mip-NeRF 360's contraction in the box's max norm): the box maps linearly onto [-1/2, 1/2]^3 and the
+        space outside it smoothly onto the rest, so the scene's dense middle gets the encoding's resolution and
+        far floor or floaters still get distinct (not clamped) codes."""
+        x = 2.0 * (means - self.bbox_min) / (self.bbox_max - self.bbox_min) - 1.0  # [N, 3]
+        if not bool(self.contract):
+            return x.clamp(-1.0, 1.0)
+        n = x.abs().amax(dim=1, keepdim=True).clamp_min(1e-12)  # [N, 1] Chebyshev norm
+        return 0.5 * torch.where(n <= 1.0, x, (2.0 - 1.0 / n) * x / n)  # [N, 3]
 
     def forward(self, means: torch.Tensor, sh0: torch.Tensor, level: int | None = None) -> torch.Tensor:
         """m_i for every Gaussian: [N, L, d], or [N, d] for one `level` (index into the configured levels)."""
@@ -106,9 +126,10 @@ class GaussianFeatureField(nn.Module):
             n_levels, dim = (int(v) for v in np.asarray(state["out_shape"]))
             n_layers = len([k for k in state if k.startswith("layers.") and k.endswith(".weight")])
             width = int(np.asarray(state["layers.0.weight"]).shape[0])
+            contract = bool(np.asarray(state["contract"]))
         except KeyError as e:
             raise InputError(f"{source}: missing field array {e.args[0]!r}") from None
-        field = cls(n_freqs=n_freqs, width=width, layers=n_layers, n_levels=n_levels, dim=dim)
+        field = cls(n_freqs=n_freqs, width=width, layers=n_layers, n_levels=n_levels, dim=dim, contract=contract)
         try:
             field.load_state_dict({k: torch.as_tensor(np.asarray(v)) for k, v in state.items()})
         except RuntimeError as e:

@@ -75,6 +75,19 @@ def _evaluate(tr: Stage1Trainer) -> dict[str, float]:
     return m
 
 
+@torch.no_grad()
+def semantic_support(tr: Stage1Trainer) -> torch.Tensor:
+    """float32 [N]: each Gaussian's semantic blending weight summed over the masked pixels of the training views
+    (pipeline.render.weights.blend_votes with the opacity L_LD renders with). 0 = no supervision ever reached it:
+    its m_i is whatever the field extrapolates there, so queries must not select it."""
+    from pipeline.render.weights import blend_votes
+
+    opa = torch.sigmoid(tr.params["sem_opacities"] if tr.cfg.semantic_opacity else tr.params["opacities"])
+    views = tr.train_idx.tolist()
+    maps = [torch.where(tr.covered[v], 0, -1) for v in views]  # [H, W] class 0 where some mask covers the pixel
+    return blend_votes(tr.params, opa, tr.Ks[views], tr.w2c[views], maps, 1, tr.W, tr.H)[:, 0]
+
+
 def train_stage1(data: Stage1Data, cfg: Stage1Config, device: torch.device, ckpt_dir: Path | None = None,
                  backend: str = "auto", *, stop_at: int | None = None) -> Stage1Result:
     """Train (or resume) stage 1 and return the arrays, curves and eval metrics.
@@ -127,11 +140,12 @@ def train_stage1(data: Stage1Data, cfg: Stage1Config, device: torch.device, ckpt
         if ckpt_path is not None and end > start:
             save(end)
         metrics = _evaluate(tr)
+        support = semantic_support(tr).cpu().numpy().astype("float32")
     gaussians = gaussians_to_numpy(tr.params)
     if not cfg.semantic_opacity:  # "w/o semantic opacity": the stored model renders LD with the appearance opacity
         gaussians["sem_opacities"] = gaussians["opacities"].copy()
     return Stage1Result(
         gaussians=gaussians, field_state=tr.field.state_arrays(), curves=curves,
         eval_curves=eval_curves, metrics=metrics, work_done=max(0, end - start),
-        iterations_done=max(start, end), scene_scale=tr.scene_scale, levels=tuple(cfg.levels),
+        iterations_done=max(start, end), scene_scale=tr.scene_scale, levels=tuple(cfg.levels), sem_support=support,
     )  # fmt: skip

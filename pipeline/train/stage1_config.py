@@ -61,8 +61,10 @@ class Stage1Config:
     shN_lr: float = 2.5e-3 / 20
     sem_opacities_lr: float = 5e-2
     field_lr: float = 1e-3
+    field_contract: bool = True  # GaussianFeatureField: contract space outside the middle half (False: clamp to a box)
     # feature field and LD supervision
     lambda_ld: float = 0.01
+    lambda_sem_alpha: float = 0.01  # |alpha_s - mask coverage| (pipeline.losses.sem_alpha_loss); 0 = off
     pe_freqs: int = 10
     field_width: int = 128
     field_layers: int = 3
@@ -125,8 +127,8 @@ class Stage1Config:
             v = getattr(self, name)
             if not _finite_number(v) or v <= 0:
                 bad(name, "must be a positive number")
-        for name in ("lambda_ld", "grow_grad2d", "grow_scale3d", "grow_scale2d", "prune_opa", "prune_scale3d",
-                     "prune_scale2d"):
+        for name in ("lambda_ld", "lambda_sem_alpha", "grow_grad2d", "grow_scale3d", "grow_scale2d", "prune_opa",
+                     "prune_scale3d", "prune_scale2d"):
             v = getattr(self, name)
             if not _finite_number(v) or v < 0:
                 bad(name, "must be a non-negative number")
@@ -155,7 +157,7 @@ class Stage1Config:
         if self.feature_source not in ("field", "per_gaussian"):
             bad("feature_source", "must be 'field' or 'per_gaussian'")
         for name in ("absgrad", "revised_opacity", "fix_opacity_reset", "field_bf16", "frozen_points",
-                     "semantic_opacity"):
+                     "field_contract", "semantic_opacity"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a boolean")
         return self
@@ -263,3 +265,4 @@ class Stage1Result:
     iterations_done: int
     scene_scale: float
     levels: tuple[str, ...] = field(default_factory=tuple)
+    sem_support: np.ndarray | None = None  # float32 [N]: see stage1.semantic_support

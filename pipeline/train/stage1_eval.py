@@ -43,17 +43,18 @@ def render_rgb(gaussians: Mapping[str, Tensor], Ks: Tensor, w2c: Tensor, width: 
 
 def render_features(gaussians: Mapping[str, Tensor], feats: Tensor, Ks: Tensor, w2c: Tensor, width: int,
                     height: int, *, near_plane: float = 0.01, far_plane: float = 1e10,
-                    backend: str = "auto", semantic_opacity: bool = True) -> Tensor:
+                    backend: str = "auto", semantic_opacity: bool = True, with_alpha: bool = False):
     """Rasterize per-Gaussian features [N, D] with the *semantic* opacity (or, semantic_opacity=False: the
-    "w/o semantic opacity" ablation, the appearance opacity), black background -> [C, H, W, D]."""
+    "w/o semantic opacity" ablation, the appearance opacity), black background -> [C, H, W, D]; with_alpha:
+    also the accumulated (semantic) alpha [C, H, W, 1]."""
     g = gaussians
     opa = torch.sigmoid(g["sem_opacities"] if semantic_opacity else g["opacities"])  # [N]
-    out, _, _ = rasterize(
+    out, alpha, _ = rasterize(
         g["means"], g["quats"], torch.exp(g["scales"]), opa, feats, w2c, Ks,
         width, height, near_plane=near_plane, far_plane=far_plane,
         backgrounds=feats.new_zeros(len(w2c), feats.shape[1]), backend=backend,
     )  # fmt: skip
-    return out
+    return (out, alpha) if with_alpha else out
 
 
 def field_context(device: torch.device, bf16: bool):
@@ -76,12 +77,12 @@ def ld_features_of(gaussians: Mapping[str, Tensor], field: GaussianFeatureField 
 def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | PerGaussianFeatures, Ks: Tensor,
               w2c: Tensor, width: int, height: int, level: int, *, near_plane: float = 0.01,
               far_plane: float = 1e10, backend: str = "auto", bf16: bool = False,
-              semantic_opacity: bool = True, visible_only: bool | None = None) -> Tensor:
+              semantic_opacity: bool = True, visible_only: bool | None = None, with_alpha: bool = False):
     """The rendered LD map M_hat of one level (index into the trained levels) for C views -> [C, H, W, d].
 
     semantic_opacity=False rasterizes with the appearance opacity (only the training of that ablation needs it:
     its stored sem_opacities are a copy of the opacities). Gradients flow if the caller has them enabled (wrap
-    in torch.no_grad() for inference). visible_only=True evaluates the field on `footprint_mask`'s Gaussians
+    in torch.no_grad() for inference); with_alpha: also the accumulated semantic alpha [C, H, W, 1]. visible_only=True evaluates the field on `footprint_mask`'s Gaussians
     only (the same map; visible_only=False is the obvious path the tests compare it with); None = on CPU only,
     where it pays (on CUDA the sync and gathers cost more than the bf16 MLP saves; Stage1Config.field_visible_only).
     """
@@ -97,8 +98,8 @@ def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | Per
         sub = {"means": g["means"][idx], "sh0": g["sh0"][idx]}  # [n_vis, ...]
         m_vis = ld_features_of(sub, field, level, bf16)  # [n_vis, d]
         m = m_vis.new_zeros(n, m_vis.shape[1]).index_copy(0, idx, m_vis)  # [N, d], zeros never drawn
-    return render_features(gaussians, m, Ks, w2c, width, height, near_plane=near_plane,
-                           far_plane=far_plane, backend=backend, semantic_opacity=semantic_opacity)
+    return render_features(gaussians, m, Ks, w2c, width, height, near_plane=near_plane, far_plane=far_plane,
+                           backend=backend, semantic_opacity=semantic_opacity, with_alpha=with_alpha)
 
 
 @torch.no_grad()

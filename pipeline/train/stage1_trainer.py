@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import TrainingError
-from pipeline.losses import ld_loss_terms, mask_contrastive_loss, photometric_loss, psnr
+from pipeline.losses import ld_loss_terms, mask_contrastive_loss, photometric_loss, psnr, sem_alpha_loss
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.models.gaussians import init_gaussians, initial_points, param_keys, scene_scale_from_cameras
 from pipeline.train.stage1_config import Stage1Config, Stage1Data
@@ -76,6 +76,7 @@ class Stage1Trainer:
         self.w2c = torch.as_tensor(np.asarray(data.w2c, np.float32)).to(dev)  # [V, 4, 4]
         self.ld_index = torch.from_numpy(np.ascontiguousarray(data.ld_index)).to(dev)  # int32 [V, L, H, W]
         self.codes = torch.from_numpy(np.ascontiguousarray(data.codes)).to(dev)  # [R, d]
+        self.covered = (self.ld_index >= 0).any(dim=1)  # bool [V, H, W]: some mask at some level
         self.train_idx = np.asarray(data.train_idx, np.int64)
         self.eval_idx = np.asarray(data.eval_idx, np.int64)
         self.scene_scale = scene_scale_from_cameras(np.asarray(data.w2c))
@@ -98,7 +99,7 @@ class Stage1Trainer:
             self.field = PerGaussianFeatures(len(cfg.levels), cfg.ld_dim).to(dev)
         else:
             self.field = GaussianFeatureField(cfg.pe_freqs, cfg.field_width, cfg.field_layers, len(cfg.levels),
-                                              cfg.ld_dim).to(dev)
+                                              cfg.ld_dim, contract=cfg.field_contract).to(dev)
         if not cfg.semantic_opacity:
             self.params["sem_opacities"].requires_grad_(False)
         self._build_optimizers()
@@ -151,11 +152,11 @@ class Stage1Trainer:
                           near_plane=self.cfg.near_plane, far_plane=self.cfg.far_plane, backend=self.backend,
                           absgrad=self.cfg.absgrad)  # [C, H, W, 3], info
 
-    def render_ld(self, cams: torch.Tensor, level: int) -> torch.Tensor:
+    def render_ld(self, cams: torch.Tensor, level: int, with_alpha: bool = False):
         return render_ld(self.params, self.field, self.Ks[cams], self.w2c[cams], self.W, self.H, level,
                          near_plane=self.cfg.near_plane, far_plane=self.cfg.far_plane, backend=self.backend,
                          bf16=self.cfg.field_bf16, semantic_opacity=self.cfg.semantic_opacity,
-                         visible_only=self.field_visible_only)  # [C, H, W, d]
+                         visible_only=self.field_visible_only, with_alpha=with_alpha)  # [C, H, W, d] (+ alpha)
 
     @property
     def field_visible_only(self) -> bool | None:
@@ -213,7 +214,7 @@ class Stage1Trainer:
             if step == cfg.feature_start:
                 self.field.set_bounds(self.params["means"])
             level = self.level_for_step(step)
-            sem = self.render_ld(cams, level)
+            sem, sem_alpha = self.render_ld(cams, level, with_alpha=True)  # [B, H, W, d], [B, H, W, 1]
             if cfg.ld_supervision == "contrastive":
                 l_ld = self.contrastive_term(sem, cams, level, step)
             else:
@@ -221,6 +222,11 @@ class Stage1Trainer:
                 l_ld, ld_cos = ld_loss_terms(sem, target, valid)
             self._check(step, 1, l_ld)
             loss = loss + cfg.lambda_ld * l_ld
+            if cfg.lambda_sem_alpha > 0 and cfg.semantic_opacity:
+                # semantic coverage: alpha_s -> 1 where a mask says "an object is here", -> 0 where none does, so a
+                # Gaussian's semantic opacity means "belongs to a segmented object" and unmasked pixels (and the
+                # Gaussians that only draw there) carry no language at query time
+                loss = loss + cfg.lambda_sem_alpha * sem_alpha_loss(sem_alpha, self.covered[cams])
         loss.backward()
         for opt in self.optimizers.values():
             opt.step()

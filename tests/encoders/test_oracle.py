@@ -7,10 +7,12 @@ import sys
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from pipeline.encoders.base import LEVELS, segmap
 from pipeline.encoders.oracle import OracleImage, OracleSegmenter, OracleText, load_objects, words
 from pipeline.errors import InputError
+from pipeline.relevance import NEGATIVES, relevancy
 
 
 def _scene(tmp_path):
@@ -57,24 +59,62 @@ def test_segmenter_missing_or_broken_png(tmp_path):
         load_objects(tmp_path / "nope" / "objects.json")
 
 
-def test_text_is_compositional():
+ABSENT = ["piano", "umbrella", "giraffe", "laptop", "bicycle", "teapot", "spaceship", "red car", "green sofa",
+          "blue whale", "wooden spoon", "stack of pancakes"]  # no shared word, or a shared modifier only
+
+
+def test_clip_like_cosine_statistics():
+    """The statistics the oracle imitates (OracleStats): own > shared head noun > shared modifier > unrelated,
+    and the canonical negatives sit between a shared head noun and a shared modifier, close to every image."""
     t = OracleText(dim=512, seed=0)
-    e = t.encode_text(["red apple", "green apple", "blue mug", "Red  APPLE!"])
-    np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1, atol=1e-6)
-    assert e[0] @ e[1] > 0.35 and abs(e[0] @ e[2]) < 0.2  # share "apple" (cos ~0.5) vs unrelated (~0)
-    np.testing.assert_array_equal(e[0], e[3])  # case and punctuation do not matter
-    assert words("dall-e brand") == ["dall", "e", "brand"]
+    s = t.stats
+    img = t.encode_image_names(["red apple", "green apple", "stack of books", "white plate"])
+    txt = t.encode_text(["red apple", "green apple", "red mug", "piano", *NEGATIVES])
+    np.testing.assert_allclose(np.linalg.norm(img, axis=1), 1, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(txt, axis=1), 1, atol=1e-6)
+    c = img @ txt.T
+    tol = 0.03  # random word-vector overlaps in 512-D: ~N(0, 1/512) times the semantic coefficients
+    assert abs(c[0, 0] - s.own) < tol and abs(c[1, 1] - s.own) < tol
+    assert abs(c[0, 1] - s.cos(s.head_weight)) < tol  # shares the head noun "apple"
+    assert abs(c[0, 2] - s.cos(s.modifier_weight)) < tol  # shares the modifier "red"
+    assert abs(c[0, 3] - s.unrelated) < tol
+    assert np.all(np.abs(c[:, 4:] - s.negative) < tol)  # generic words: close to every image
+    assert c[0, 0] > c[0, 1] > c[0, 2] > c[0, 3]
+    assert (img @ img.T).min() > 0.6 and (txt @ txt.T).min() > 0.6  # CLIP's modality gap: high within a modality
     assert np.isfinite(t.encode_text([" "])).all()
-    assert not np.allclose(OracleText(512, seed=1).encode_text(["red apple"]), e[0])
+    assert words("dall-e brand") == ["dall", "e", "brand"]
+    np.testing.assert_array_equal(t.encode_text(["red apple"]), t.encode_text(["Red  APPLE!"]))
+
+
+def test_relevancy_orders_exact_partial_unrelated_and_absent_is_no_match():
+    """Under the LERF relevancy (temperature 10): an exact match beats a partial word match, which beats an
+    unrelated phrase; a phrase naming nothing in the scene stays below 0.5 (prefers a negative) on every object."""
+    t = OracleText(dim=512, seed=0)
+    scene = ["red apple", "green apple", "yellow banana", "blue mug", "red mug", "white plate", "stack of books",
+             "green toy chair", "wooden table", "tiled floor"]
+    img = torch.as_tensor(t.encode_image_names(scene))
+    neg = torch.as_tensor(t.encode_text(list(NEGATIVES)))
+    r = relevancy(img, torch.as_tensor(t.encode_text(scene)), neg)  # [objects, queries]
+    own = r.diagonal()
+    assert (own > 0.65).all()
+    off = r.masked_fill(torch.eye(len(scene), dtype=torch.bool), 0)
+    assert (own > off.max(dim=0).values + 0.15).all()  # every query's own object wins by a margin
+    ra = relevancy(img, torch.as_tensor(t.encode_text(["green apple", "red mug", "piano"])), neg)[0]  # red apple
+    assert r[0, 0] > ra[0] > ra[1] > ra[2]  # exact > shared head noun > shared modifier > unrelated
+    absent = relevancy(img, torch.as_tensor(t.encode_text(ABSENT)), neg)
+    assert absent.max() < 0.5
+    nothing = torch.as_tensor(t.encode_image_names([None]))
+    assert relevancy(nothing, torch.as_tensor(t.encode_text(scene)), neg).max() < 0.4
 
 
 def test_text_values_are_fixed_for_a_seed():
     t = OracleText(dim=512, seed=0)
-    np.testing.assert_allclose(t.encode_text(["red apple"])[0, :4], [0.02189985, -0.00911378, -0.00929108, -0.01522158],
+    np.testing.assert_allclose(t.encode_text(["red apple"])[0, :4], [-0.04219776, -0.081759, 0.02845384, -0.04681348],
                                atol=1e-7)
-    np.testing.assert_allclose(t.word_vector("apple")[:3], [0.0223948, -0.01901268, -0.05545685], atol=1e-7)
-    np.testing.assert_allclose(OracleText(16, 3).encode_text(["Blue mug!"])[0, :3], [-0.52290744, -0.25066376,
-                                                                                   -0.06823922], atol=1e-7)
+    np.testing.assert_allclose(t.word_vector("apple")[:3], [0.01468103, -0.02930811, -0.05298201], atol=1e-7)
+    np.testing.assert_allclose(OracleText(16, 3).encode_text(["Blue mug!"])[0, :3], [-0.15728484, -0.52232921,
+                                                                                   -0.10467332], atol=1e-7)
+    assert not np.allclose(OracleText(512, seed=1).encode_text(["red apple"]), t.encode_text(["red apple"]))
     code = ("from pipeline.encoders.oracle import OracleText; import numpy as np; "
             "print(OracleText(512, 0).encode_text(['red apple'])[0, :4].tolist())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -90,7 +130,7 @@ def test_image_embedder_names_and_view_noise(tmp_path):
     text = OracleText(dim=64, seed=0)
     clean = OracleImage(tmp_path / "oracle" / "objects.json", text=text)
     f = clean.embed_masks(np.zeros((12, 16, 3), np.uint8), lv, view_index=0)
-    np.testing.assert_allclose(f, text.encode_text(["blue mug", "red apple", "green apple"]), atol=1e-6)
+    np.testing.assert_allclose(f, text.encode_image_names(["blue mug", "red apple", "green apple"]), atol=1e-6)
     noisy = OracleImage(tmp_path / "oracle" / "objects.json", text=text, noise_std=0.3, seed=5)
     a = noisy.embed_masks(None, lv, view_index=0)
     b = noisy.embed_masks(None, lv, view_index=1)
