@@ -5,12 +5,33 @@
 
 scenes:
   demo: demo
+  eval_mixed: demo
+  eval_large: demo
   demo_scannet: scannet_demo
 
 # Synthetic scenes the `synth` stage generates under data/scenes/<name> (see pipeline/synth.py SynthConfig).
+# The LERF-kind scenes hold every 5th view out of training and label exactly those (label_stride = the demo
+# profile's import.holdout_every), so 2D/3D metrics are measured on views training never saw; three layouts and
+# object sets (eval_*) keep quality figures from being tuned to one scene.
 synth:
   demo:
     kind: lerf
+    n_views: 40
+    label_stride: 5
+  eval_mixed:  # 9 objects sharing colours and nouns (two apples, two mugs, a blue mug and a blue bowl), layout 1
+    kind: lerf
+    objects: table_mixed
+    layout: 1
+    n_views: 40
+    label_stride: 5
+    seed: 1
+  eval_large:  # 12 objects, random layout 2
+    kind: lerf
+    objects: table_large
+    layout: 2
+    n_views: 40
+    label_stride: 5
+    seed: 2
   demo_scannet:  # a ScanNet-layout room (color/, pose/, intrinsic/, *_vh_clean_2(.labels).ply), NYU40 labels
     kind: scannet
     objects: room
@@ -65,7 +86,7 @@ pca:
 codebook:
   k_min: 8
   k_max: 64
-  n_init: 4
+  n_init: 16  # k-means restarts per k: with 4, k = 14 on eval_large found a local optimum (silhouette 0.61 < 0.68)
   max_iter: 100
   silhouette_sample: 10000
 
@@ -109,7 +130,8 @@ stage2:  # paper: 10k iterations, 32,768 sampled pixels, d_h 128, lambda_entropy
 query:
   selection:  # pipeline/query.py Selection3DConfig; gap and no_match measured in BENCHMARKS.md ("Right answers")
     rule: gap
-    gap: 0.15
+    gap: 0.2
+    smooth_k: 10
     tau: 0.6
     no_match: 0.5
     min_support: 0.01
@@ -120,6 +142,12 @@ query:
   negatives: [object, things, stuff, texture]
   point_level: l
   point_min_opacity: 0.1
+  # the no-match probe: each phrase sharing no word with the scene's objects must select nothing (metrics no_match)
+  absent_phrases: [piano, umbrella, giraffe, laptop, bicycle, teapot, spaceship, violin, elephant, toaster,
+    keyboard, skateboard, lighthouse, volcano, penguin, helicopter, cactus, saxophone, tractor, jellyfish, snowman,
+    castle, kangaroo, microscope, waterfall, dinosaur, motorcycle, telescope, pineapple, submarine, hot air balloon,
+    electric guitar, traffic light, fire hydrant, golden retriever, office printer, silver trumpet, paper lantern,
+    purple octopus, striped zebra]
 
 metrics:
   protocol: langsplat
@@ -141,7 +169,7 @@ profiles:
   demo:
     base: {}
     import:
-      holdout_every: 8
+      holdout_every: 5
     segment:
       backend: oracle
       levels: [default, s, m, l]

@@ -252,16 +252,25 @@ class ParityReport(Report):
 
 
 # ------------------------------------------------------------------------------------------ running
-def prepare_root(root: Path, params: dict, scene: str, smoke: bool, seed: int | None = None) -> None:
+# profile keys --schedule paper keeps (what the scene is, not how long it trains)
+SCENE_KEYS = {"stage1": ("frozen_points", "levels", "ld_dim"), "stage2": ()}
+
+
+def prepare_root(root: Path, params: dict, scene: str, smoke: bool, seed: int | None = None,
+                 schedule: str | None = None) -> None:
     """params.yaml and dvc.yaml into the fresh root; in --smoke, params.yaml with SMOKE_PROFILE applied; with
     `seed`, base.seed (and the profile's, if it sets one) replaced -- a run of another seed measures the
-    run-to-run spread the tolerances must allow for."""
+    run-to-run spread the tolerances must allow for; with schedule "paper", the profile's stage1/stage2
+    overrides dropped but for SCENE_KEYS (the paper's 30k + 10k iterations, the scene's own backends)."""
     root.mkdir(parents=True, exist_ok=True)
     shutil.copy2(ROOT / "dvc.yaml", root / "dvc.yaml")
-    if not smoke and seed is None:
+    if not smoke and seed is None and schedule is None:
         shutil.copy2(ROOT / "params.yaml", root / "params.yaml")
         return
     prof = params["profiles"][params["scenes"][scene]]
+    if schedule == "paper":
+        for ns, keep in SCENE_KEYS.items():
+            prof[ns] = {k: v for k, v in (prof.get(ns) or {}).items() if k in keep}
     if smoke:
         for ns, over in SMOKE_PROFILE.items():
             prof[ns] = {**(prof.get(ns) or {}), **over}
@@ -296,6 +305,9 @@ def main(argv: list[str] | None = None) -> dict:
                    "measures the seed-to-seed spread the tolerances must cover")
     p.add_argument("--smoke", action="store_true", help="a few iterations per trained stage (CPU, ~1 min); "
                    "checks that every metric is produced, not its value")
+    p.add_argument("--schedule", choices=("profile", "paper"), default="profile", help="paper: train the scene "
+                   "with the paper's stage-1/stage-2 schedule instead of its profile's (e.g. the demo's CPU one), "
+                   "to measure how far the short schedule is from the long one")
     args = p.parse_args(argv)
     argv = list(argv if argv is not None else sys.argv[1:])
 
@@ -317,7 +329,7 @@ def main(argv: list[str] | None = None) -> dict:
         root = args.root.resolve()
         if root.exists() and any(root.iterdir()) and not args.stages:
             raise SystemExit(f"parity: --root {root} is not empty (a full run needs a fresh root)")
-    prepare_root(root, params, args.scene, args.smoke, args.seed)
+    prepare_root(root, params, args.scene, args.smoke, args.seed, None if args.schedule == "profile" else "paper")
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"].get("scripts", {})
 
     from pipeline.cli import _configure_threads
@@ -329,7 +341,7 @@ def main(argv: list[str] | None = None) -> dict:
     device = resolve_device(pf.base(pf.profile_of(args.scene)).device)  # what the stages will use
     rep = ParityReport("parity", device, argv, {
         "scene": args.scene, "profile": params["scenes"][args.scene], "smoke": args.smoke, "root": str(root),
-        "seed": args.seed,
+        "seed": args.seed, "schedule": args.schedule,
         "commands": [c.cmd for c in cmds], "skipped_stages": skipped,
         "tolerances": dict(TOLERANCES), "OPENGAFF_THREADS": os.environ.get("OPENGAFF_THREADS")})
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),

@@ -22,7 +22,7 @@ from pipeline.errors import InputError, ParamError
 from pipeline.labels import FrameLabels, load_label_dir
 from pipeline.metrics.classes import ClassList
 from pipeline.progress import Progress, log
-from pipeline.query import (Selection3DConfig, classify_gaussians, gaussian_relevancy, relevancy_maps,
+from pipeline.query import (Selection3DConfig, classify_gaussians, gaussian_relevancy, knn_indices, relevancy_maps,
                             render_selection_mask, select_gaussians)
 from pipeline.relevance import NEGATIVES
 from pipeline.scene import scale_K
@@ -40,6 +40,9 @@ class QueryConfig:
     negatives: tuple[str, ...] = NEGATIVES
     point_level: str = "l"  # level whose features classify points
     point_min_opacity: float = 0.1
+    # phrases asked of every scene to measure the no-match rule: those sharing no word with any object or label
+    # category of the scene are scored (each should select 0 Gaussians and give an empty 2D mask)
+    absent_phrases: tuple[str, ...] = ()
 
     def validate(self) -> None:
         if not 0.0 < self.alpha_thresh < 1.0:
@@ -109,6 +112,33 @@ class Ceiling:
     text: object
 
 
+def absent_in_scene(phrases: tuple[str, ...] | list[str], names: set[str] | list[str]) -> list[str]:
+    """The phrases that share no word (lower-cased, stop words aside) with any of the scene's names."""
+    from pipeline.encoders.oracle import STOP_WORDS, words
+
+    used = {w for n in names for w in words(n)} - STOP_WORDS
+    return [p for p in phrases if not (set(words(p)) - STOP_WORDS) & used]
+
+
+@dataclass
+class AbsentAnswers:
+    phrases: list[str]
+    n_selected: np.ndarray  # int32 [A]
+    matched: np.ndarray  # bool [A]
+    max_relevancy: np.ndarray  # float32 [A] best candidate Gaussian relevancy
+
+
+@torch.no_grad()
+def ask_absent(sq: "SceneQuerier", phrases: list[str]) -> AbsentAnswers:
+    """The no-match probe: every phrase through the same selection as the benchmark queries."""
+    if not phrases:
+        z = np.zeros(0)
+        return AbsentAnswers([], z.astype(np.int32), z.astype(bool), z.astype(np.float32))
+    sel = sq.select(sq.encode(list(phrases)))
+    return AbsentAnswers(list(phrases), sel.selected.sum(1).cpu().numpy().astype(np.int32),
+                         sel.matched.cpu().numpy().astype(bool), sel.max_relevancy.cpu().numpy().astype(np.float32))
+
+
 class SceneQuerier:
     """Text queries on one trained scene: the one place `query` and `ask` compute relevancy, selections and the
     no-match rule. m_i depends on the (frozen) Gaussians only, so it is computed once; every view rasterizes
@@ -124,6 +154,8 @@ class SceneQuerier:
         self.scales, self.opac = torch.exp(g["scales"]), torch.sigmoid(g["opacities"])
         sup = model.sem_support
         self.support = sup if sup is not None else torch.full_like(self.opac, float("inf"))  # old store: all
+        k = cfg.selection.smooth_k
+        self.neighbors = knn_indices(g["means"], k) if k > 0 else None  # [N, k], once per scene
 
     def encode(self, texts: list[str]) -> torch.Tensor:
         return torch.as_tensor(self.text.encode_text(texts), device=self.device)  # [Q, D]
@@ -132,7 +164,7 @@ class SceneQuerier:
     def select(self, pos: torch.Tensor):
         """3D: Selection3D of unit texts pos [Q, D] (pipeline.query.select_gaussians: candidates, no match)."""
         rel3d = gaussian_relevancy(self.m, self.decoders, pos, self.neg, self.cfg.temperature)  # [L, N, Q]
-        return select_gaussians(rel3d, self.cfg.selection, self.opac, self.support)
+        return select_gaussians(rel3d, self.cfg.selection, self.opac, self.support, self.neighbors)
 
     @torch.no_grad()
     def maps(self, pos: torch.Tensor, Kv: torch.Tensor, vm: torch.Tensor, W: int, H: int) -> torch.Tensor:

@@ -121,10 +121,14 @@ class Selection3DConfig:
     the text over every canonical negative); otherwise nothing is selected, in 3D and in 2D.
     Rule: "gap" selects the candidates within `gap` of the best candidate's relevancy; "minmax" is VALA's
     clip(2u - 1, 0, 1) > tau on the min-max normalised relevancy u. Both also need relevancy > no_match.
+    Smoothing (smooth_k > 0, VALA's): every rule reads r~_i = (r_i + mean of r over i's smooth_k nearest
+    Gaussians, i included) / 2, so one Gaussian's noisy feature neither drops out of its object nor sets the
+    best value alone; smooth_k = 0 reads the raw relevancy.
     """
 
     rule: str = "gap"
-    gap: float = 0.15
+    gap: float = 0.2
+    smooth_k: int = 10
     tau: float = 0.6                      # rule "minmax" (VALA scripts/eval_lerf_ovs_3d.sh)
     no_match: float = 0.5
     min_support: float | None = 0.01      # None: every Gaussian is a candidate
@@ -136,6 +140,8 @@ class Selection3DConfig:
             raise ParamError(f"rule: must be 'gap' or 'minmax', got {self.rule!r}")
         if not 0.0 < self.gap < 1.0:
             raise ParamError(f"gap: must be in (0, 1), got {self.gap}")
+        if not isinstance(self.smooth_k, int) or isinstance(self.smooth_k, bool) or self.smooth_k < 0:
+            raise ParamError(f"smooth_k: must be an integer >= 0, got {self.smooth_k!r}")
         if not 0.0 <= self.tau < 1.0:
             raise ParamError(f"tau: must be in [0, 1), got {self.tau}")
         if not 0.0 <= self.no_match < 1.0:
@@ -171,12 +177,42 @@ def candidates(n: int, cfg: Selection3DConfig, opacities: Tensor | None = None, 
     return cand
 
 
+def knn_indices(means: Tensor, k: int) -> Tensor:
+    """int64 [N, k]: each Gaussian's k nearest Gaussians by centre (itself first), via scipy's cKDTree on CPU."""
+    from scipy.spatial import cKDTree
+
+    x = means.detach().float().cpu().numpy()
+    k = max(1, min(int(k), len(x)))
+    _, idx = cKDTree(x).query(x, k=k, workers=-1)
+    return torch.as_tensor(idx.reshape(len(x), k), dtype=torch.int64, device=means.device)
+
+
+def smooth_knn(rel: Tensor, neighbors: Tensor) -> Tensor:
+    """0.5 (r + mean of r over each Gaussian's neighbours): rel [L, N, Q], neighbors int64 [N, k] -> [L, N, Q].
+
+    As a sparse [N, N] averaging matrix times [N, L*Q], so memory stays O(N k + N L Q) at any N (a gather of
+    [L, N, k, Q] would be gigabytes at 1M Gaussians and 60 queries)."""
+    L, N, Q = rel.shape
+    k = neighbors.shape[1]
+    rows = torch.arange(N, device=rel.device).repeat_interleave(k)                   # [N k]
+    avg = torch.sparse_coo_tensor(torch.stack([rows, neighbors.reshape(-1).to(rel.device)]),
+                                  torch.full((N * k,), 1.0 / k, device=rel.device), (N, N))
+    x = rel.permute(1, 0, 2).reshape(N, L * Q).float()                              # [N, L*Q]
+    mean = torch.sparse.mm(avg, x).reshape(N, L, Q).permute(1, 0, 2)                 # [L, N, Q]
+    return 0.5 * (rel.float() + mean)
+
+
 @torch.no_grad()
 def select_gaussians(rel: Tensor, cfg: Selection3DConfig, opacities: Tensor | None = None,
-                     support: Tensor | None = None) -> Selection3D:
-    """rel [L, N, Q] (gaussian_relevancy), opacities [N] in [0, 1], support [N] -> Selection3D."""
+                     support: Tensor | None = None, neighbors: Tensor | None = None) -> Selection3D:
+    """rel [L, N, Q] (gaussian_relevancy), opacities [N] in [0, 1], support [N], neighbors [N, k] (knn_indices,
+    needed iff cfg.smooth_k > 0) -> Selection3D."""
     cfg.validate()
     L, N, Q = rel.shape
+    if cfg.smooth_k > 0:
+        if neighbors is None:
+            raise ValueError("Selection3DConfig.smooth_k > 0 but no neighbour indices were given (knn_indices)")
+        rel = smooth_knn(rel, neighbors[:, :cfg.smooth_k])
     cand = candidates(N, cfg, opacities, support, rel.device)                      # [N]
     neg_inf = torch.tensor(float("-inf"), device=rel.device)
     r_c = torch.where(cand[None, :, None], rel, neg_inf)                           # [L, N, Q]

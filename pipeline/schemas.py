@@ -90,6 +90,10 @@ QUERY = Schema("query", 2, (
     Field("level3d", "int32", ("Q",)),
     Field("max_rel3d", "float32", ("Q",)),
     Field("matched", "bool", ("Q",)),  # the no-match rule did not fire: False -> empty answers in 2D and 3D
+    Field("absent_phrases", STR, ("A",)),  # the no-match probe (query.absent_phrases sharing no scene word)
+    Field("absent_selected", "int32", ("A",)),
+    Field("absent_matched", "bool", ("A",)),
+    Field("absent_max_rel", "float32", ("A",)),
     Field("boxes", "float32", ("B", 4)),  # x1 y1 x2 y2 of every GT box, box_pair = its pair
     Field("box_pair", "int32", ("B",)),
     Field("ceiling_relevancy", "float32", ("Q", 1, "H", "W"), optional=True),  # perfect features (pipeline/ceiling)

@@ -92,8 +92,20 @@ def score_points(q) -> dict:
     return out
 
 
-def summary(pairs: list[PairScore], points: dict) -> dict:
+def score_absent(q) -> dict:
+    """The no-match probe: how many phrases naming nothing in the scene got "no match" (0 Gaussians)."""
+    n = len(q["absent_selected"])
+    if n == 0:
+        return {}
+    sel, matched, mx = q["absent_selected"], q["absent_matched"], q["absent_max_rel"]
+    return {"n_phrases": n, "n_no_match": int((~matched & (sel == 0)).sum()), "gaussians_selected": int(sel.sum()),
+            "max_relevancy": float(mx.max())}
+
+
+def summary(pairs: list[PairScore], points: dict, absent: dict | None = None) -> dict:
     res: dict = {}
+    if absent:
+        res["no_match"] = absent
     if pairs:
         res["lerf2d"] = lerf2d.summarize([p.r2d for p in pairs]).as_dict()
         res["lerf3d"] = lerf3d.summarize([p.r3d for p in pairs]).as_dict()

@@ -8,8 +8,8 @@ import shutil
 from pipeline.cli import StageContext
 from pipeline.progress import log
 from pipeline.schemas import QUERY
-from pipeline.scoring import (MetricsConfig, score_pairs, score_points, summary, write_pair_csv, write_pictures,
-                              write_point_plys)
+from pipeline.scoring import (MetricsConfig, score_absent, score_pairs, score_points, summary, write_pair_csv,
+                              write_pictures, write_point_plys)
 from pipeline.store import open_store
 
 NAME = "metrics"
@@ -20,7 +20,7 @@ def run(ctx: StageContext) -> None:
     cfg = ctx.get("metrics", MetricsConfig)
     q = open_store(ctx.paths.store("query"), QUERY)
     pairs = score_pairs(q, cfg)
-    res = summary(pairs, score_points(q))
+    res = summary(pairs, score_points(q), score_absent(q))
     out = ctx.paths.metrics()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")

@@ -7,7 +7,8 @@ import numpy as np
 
 from pipeline.cli import StageContext
 from pipeline.embedding import EmbedConfig, make_text_encoder
-from pipeline.evaluation import QueryConfig, answer_frames, classify_points, match_frames, oracle_ceiling
+from pipeline.evaluation import (QueryConfig, SceneQuerier, absent_in_scene, answer_frames, ask_absent,
+                                 classify_points, match_frames, oracle_ceiling)
 from pipeline.metrics.classes import scannet_classes, scene_classes
 from pipeline.progress import log
 from pipeline.scene import read_objects
@@ -36,6 +37,10 @@ def run(ctx: StageContext) -> None:
     if embed.backend == "oracle" and (ctx.paths.scene_dir / "oracle" / "masks").is_dir() and frames:
         ceiling = oracle_ceiling(model, views, ctx.paths.scene_dir, frames, text, device)
     answers = answer_frames(model, decoders, text, frames, views["K"], views["w2c"], (H, W), cfg, device, ceiling)
+    scene_names = set(read_objects(ctx.paths.scene_dir).values()) if objects.is_file() else set()
+    scene_names |= {c.category for fr in frames for c in fr.labels.categories}
+    absent = ask_absent(SceneQuerier(model, decoders, text, cfg, device),
+                        absent_in_scene(cfg.absent_phrases, scene_names))
     lists = []
     if "point_labels" in views:
         if views.attrs["kind"] == "scannet":
@@ -74,6 +79,10 @@ def run(ctx: StageContext) -> None:
         w.write("pred3d", cat([a.pred3d for a in answers], (0, Hl, Wl), bool))
         for k, dt in (("n_selected", np.int32), ("level3d", np.int32), ("max_rel3d", np.float32), ("matched", bool)):
             w.write(k, cat([getattr(a, k) for a in answers], (0,), dt))
+        w.write("absent_phrases", absent.phrases)
+        w.write("absent_selected", absent.n_selected)
+        w.write("absent_matched", absent.matched)
+        w.write("absent_max_rel", absent.max_relevancy)
         w.write("boxes", cat(boxes, (0, 4), np.float32))
         w.write("box_pair", cat(box_pair, (0,), np.int32))
         if lists:

@@ -8,9 +8,9 @@ import torch.nn.functional as F
 
 from pipeline.errors import ParamError
 from pipeline.models.attention import CodebookAttention, MLPDecoder, random_codebook
-from pipeline.query import (Selection3DConfig, classify_gaussians, commutation_check, gaussian_relevancy,
+from pipeline.query import (Selection3DConfig, classify_gaussians, commutation_check, gaussian_relevancy, knn_indices,
                             language_features, relevancy_from_scores, relevancy_maps, render_selection_mask,
-                            select_gaussians, text_scores)
+                            select_gaussians, smooth_knn, text_scores)
 from pipeline.relevance import relevancy, relevancy_reference
 
 
@@ -85,26 +85,73 @@ def _rel() -> torch.Tensor:
 
 
 def test_selection_rule_on_handcrafted_relevancy():
-    sel = select_gaussians(_rel(), Selection3DConfig())
+    cfg = Selection3DConfig(min_support=None, gap=0.15, smooth_k=0)  # no_match 0.5
+    sel = select_gaussians(_rel(), cfg)
     assert sel.level.tolist() == [0, 0, 1]
-    assert sel.selected[0].nonzero().squeeze(1).tolist() == [0, 1]
-    assert not sel.selected[1].any()                         # matches nothing -> selects nothing
+    assert sel.selected[0].nonzero().squeeze(1).tolist() == [0, 1]       # within 0.15 of the best (0.90)
+    assert not sel.selected[1].any() and sel.matched.tolist() == [True, False, True]  # max 0.45 <= 0.5: no match
     assert sel.selected[2].nonzero().squeeze(1).tolist() == [3, 4]
     torch.testing.assert_close(sel.max_relevancy, torch.tensor([0.90, 0.45, 0.95]))
-    # without the absolute guard the pure min-max rule picks the best of the unmatched query
-    loose = select_gaussians(_rel(), Selection3DConfig(min_relevancy=None))
-    assert loose.selected[1].nonzero().squeeze(1).tolist() == [1]
-    # a higher tau keeps only the top one
-    assert select_gaussians(_rel(), Selection3DConfig(tau=0.9)).selected[0].nonzero().squeeze(1).tolist() == [0]
-    # opacity filter removes candidates (Gaussian 1)
+    # VALA's min-max rule: a higher tau keeps only the top one; the unmatched query still selects nothing
+    mm = select_gaussians(_rel(), Selection3DConfig(rule="minmax", tau=0.9, min_support=None, smooth_k=0))
+    assert mm.selected[0].nonzero().squeeze(1).tolist() == [0] and not mm.selected[1].any()
+    # candidates: support (which Gaussians semantic supervision reached) and opacity filters
+    sup = torch.tensor([5.0, 0.0, 5.0, 5.0, 5.0, 5.0])
+    assert select_gaussians(_rel(), Selection3DConfig(gap=0.15, smooth_k=0), support=sup).selected[0].nonzero().squeeze(1).tolist() == [0]
     opac = torch.tensor([0.9, 0.05, 0.9, 0.9, 0.9, 0.9])
-    op = select_gaussians(_rel(), Selection3DConfig(min_opacity=0.1), opacities=opac)
+    op = select_gaussians(_rel(), Selection3DConfig(min_support=None, min_opacity=0.1, smooth_k=0), opacities=opac)
     assert op.selected[0].nonzero().squeeze(1).tolist() == [0]
-    # fixed level
-    fixed = select_gaussians(_rel(), Selection3DConfig(level=1))
+    with pytest.raises(ValueError, match="support"):
+        select_gaussians(_rel(), Selection3DConfig(smooth_k=0))
+    with pytest.raises(ValueError, match="neighbour"):
+        select_gaussians(_rel(), Selection3DConfig(min_support=None))
+    fixed = select_gaussians(_rel(), Selection3DConfig(level=1, min_support=None, gap=0.15, smooth_k=0))
     assert fixed.level.tolist() == [1, 1, 1] and fixed.selected[0].nonzero().squeeze(1).tolist() == [0, 1]
     with pytest.raises(ParamError, match="tau"):
         Selection3DConfig(tau=1.5).validate()
+    with pytest.raises(ParamError, match="rule"):
+        Selection3DConfig(rule="best").validate()
+
+
+def test_selection_is_monotonic_in_its_thresholds():
+    """A wider gap (or a lower tau, or a lower no-match threshold) never drops a selected Gaussian."""
+    g = torch.Generator().manual_seed(0)
+    rel = torch.rand(3, 400, 6, generator=g) * 0.6 + 0.2  # [L, N, Q] in [0.2, 0.8]
+    sup = torch.rand(400, generator=g)
+    nn = knn_indices(torch.rand(400, 3, generator=g), 10)
+
+    def sel(**kw):
+        return select_gaussians(rel, Selection3DConfig(**kw), support=sup, neighbors=nn).selected
+
+    prev = sel(gap=0.01)
+    for gap in (0.05, 0.1, 0.2, 0.4, 0.9):
+        cur = sel(gap=gap)
+        assert bool((prev <= cur).all()) and int(cur.sum()) >= int(prev.sum())
+        prev = cur
+    assert int(prev.sum()) > int(sel(gap=0.01).sum())  # the sweep did widen the selection
+    prev = sel(rule="minmax", tau=0.95)
+    for tau in (0.8, 0.6, 0.3, 0.0):
+        cur = sel(rule="minmax", tau=tau)
+        assert bool((prev <= cur).all())
+        prev = cur
+    prev = sel(no_match=0.79)
+    for nm in (0.7, 0.6, 0.5, 0.3):
+        cur = sel(no_match=nm)
+        assert bool((prev <= cur).all())
+        prev = cur
+
+
+def test_knn_smoothing_equals_a_direct_gather():
+    g = torch.Generator().manual_seed(3)
+    means = torch.rand(300, 3, generator=g)
+    nn = knn_indices(means, 10)  # [N, 10]
+    d = torch.cdist(means, means)
+    assert torch.equal(nn[:, 0], torch.arange(300))  # itself first
+    kth = d.sort(dim=1).values[:, 9]
+    assert bool((d.gather(1, nn).amax(1) <= kth + 1e-6).all())  # the 10 nearest
+    rel = torch.rand(2, 300, 4, generator=g)
+    ref = 0.5 * (rel + rel[:, nn, :].mean(2))  # [L, N, k, Q] -> mean over k
+    torch.testing.assert_close(smooth_knn(rel, nn), ref)
 
 
 def _cam(W: int = 40, H: int = 30, f: float = 40.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -221,5 +268,6 @@ def test_fast_relevancy_equals_direct_at_1m_gaussians_on_cuda():
     fast = relevancy_maps(ld[None], [mod], pos, neg)
     ref = relevancy_maps(ld[None], [mod], pos, neg, fast=False)
     assert float((fast - ref).abs().max()) < 2e-2
-    sel = select_gaussians(gaussian_relevancy(m[None].expand(3, N, d), [mod] * 3, pos, neg), Selection3DConfig())
+    sel = select_gaussians(gaussian_relevancy(m[None].expand(3, N, d), [mod] * 3, pos, neg),
+                          Selection3DConfig(min_support=None, smooth_k=0))
     assert sel.selected.shape == (5, N) and sel.selected.dtype == torch.bool

@@ -335,3 +335,19 @@ def test_shape_mismatch_and_bad_protocol():
     with pytest.raises(ValueError):
         L.evaluate_query_2d(np.zeros((1, 10, 10), np.float32), CategoryGT("a", np.zeros((10, 10), bool),
                                                                           np.zeros((1, 4))), "lerf")
+
+
+def test_unmatched_query_scores_an_empty_answer():
+    """matched=False (the no-match rule fired): empty mask, IoU 0, no localization hit, whatever the map says."""
+    from pipeline.labels import CategoryGT
+    from pipeline.metrics.lerf2d import evaluate_query_2d
+
+    r = np.full((2, 80, 90), 0.3, np.float32)
+    r[:, 20:60, 25:65] = 0.9
+    gt = np.zeros((80, 90), bool)
+    gt[20:60, 25:65] = True
+    c = CategoryGT("cup", gt, np.array([[25.0, 20.0, 64.0, 59.0]]))
+    hit = evaluate_query_2d(r, c)
+    assert hit.iou > 0.5 and hit.hit
+    miss = evaluate_query_2d(r, c, matched=False)
+    assert miss.iou == 0.0 and not miss.hit and not miss.pred_mask.any() and len(miss.loc_points) == 0

@@ -113,3 +113,20 @@ def test_folded_fp16_on_cuda_matches_fp32():
         ref = F.normalize(mod(m)[0], dim=-1) @ text.T
     s = fa.scores(m, fa.text_table(text)).float()
     assert (s - ref).abs().max() < 5e-3
+
+
+def test_nearest_centroid_init_is_the_gaussian_assignment():
+    """At init, A(m) = softmax_j(-|m - c_j|^2 / (2 sigma2)) for the given LD centres (stage 2's starting point)."""
+    from pipeline.models.attention import CodebookAttention, random_codebook
+
+    g = torch.Generator().manual_seed(0)
+    d, D, nc = 16, 64, 7
+    mod = CodebookAttention(d, D, nc, d_h=32, codebook_init=random_codebook(nc, D, 3), seed=0)
+    centers = torch.randn(nc, d, generator=g)
+    mod.init_nearest_centroid(centers, sigma2=0.05)
+    m = centers[torch.randint(0, nc, (50,), generator=g)] + 0.2 * torch.randn(50, d, generator=g)
+    ref = torch.softmax(-((m[:, None] - centers[None]) ** 2).sum(-1) / (2 * 0.05), dim=-1)
+    with torch.no_grad():
+        got = mod.attention(m)
+    assert float((got - ref).abs().max()) < 2e-2  # the remaining rows keep 1% of their random init
+    assert torch.equal(got.argmax(1), ((m[:, None] - centers[None]) ** 2).sum(-1).argmin(1))

@@ -78,3 +78,27 @@ def test_from_arrays_round_trip():
     del bad["out_shape"]
     with pytest.raises(InputError, match="out_shape"):
         GaussianFeatureField.from_arrays(bad)
+
+
+def test_contracted_encoding_keeps_the_middle_half_linear():
+    from pipeline.models.field import GaussianFeatureField
+
+    g = torch.Generator().manual_seed(0)
+    near = torch.randn(900, 3, generator=g) * 0.2        # a dense middle (the table)
+    far = torch.randn(300, 3, generator=g) * 3.0         # a wide floor
+    means = torch.cat([near, far])
+    f = GaussianFeatureField(n_freqs=2, width=8, layers=2, n_levels=1, dim=2)
+    f.set_bounds(means)
+    x = f.normalise(means)
+    assert float(x.abs().max()) <= 1.0
+    inside = x.abs().amax(1) <= 0.5
+    assert 0.45 < float(inside.float().mean()) < 0.6   # half of the Gaussians (padded 5%) in the linear half
+    # monotone along a ray and continuous at the box edge
+    t = torch.linspace(0, 20, 8001)[:, None] * torch.tensor([[1.0, 0.3, -0.2]]) + (f.bbox_min + f.bbox_max) / 2
+    y = f.normalise(t)[:, 0]
+    assert bool((y[1:] >= y[:-1] - 1e-7).all()) and float((y[1:] - y[:-1]).abs().max()) < 0.05
+    clamp = GaussianFeatureField(n_freqs=2, width=8, layers=2, n_levels=1, dim=2, contract=False)
+    clamp.set_bounds(means)
+    assert float(clamp.normalise(means).abs().max()) == 1.0  # the earlier box clamps the far floor
+    back = GaussianFeatureField.from_arrays(f.state_arrays())
+    torch.testing.assert_close(back.normalise(means), x)
