@@ -14,6 +14,8 @@ is also returned.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,17 +60,26 @@ def _unit_rows(features: np.ndarray) -> np.ndarray:
 
 
 def _kmeanspp(x: torch.Tensor, k: int, rng: np.random.Generator) -> torch.Tensor:
-    """k-means++ seeds on unit rows x [R, D] -> [k, D]; D(x) = 2 - 2 cos to the nearest seed."""
+    """Greedy k-means++ seeds on unit rows x [R, D] -> [k, D]; D(x) = 2 - 2 cos to the nearest seed.
+
+    Each step draws 2 + ln k candidates with probability ~ D(x) and keeps the one that lowers the summed D most
+    (Arthur & Vassilvitskii's greedy variant, scikit-learn's default). Why: with one candidate per step, k = 14 on
+    a 14-object scene settled in a local optimum that merged two objects (silhouette 0.61 against the true
+    partition's 0.68), so the silhouette search picked too few codes; the greedy seeds found the true partition."""
     r = x.shape[0]
+    trials = 2 + int(math.log(k))
     first = int(rng.integers(r))
     centers = [x[first]]
     d2 = (2 - 2 * (x @ x[first])).clamp_min(0).double()  # [R]
     for _ in range(1, k):
         p = d2.cpu().numpy()
         total = p.sum()
-        nxt = int(rng.choice(r, p=p / total)) if total > 0 else int(rng.integers(r))
-        centers.append(x[nxt])
-        d2 = torch.minimum(d2, (2 - 2 * (x @ x[nxt])).clamp_min(0).double())
+        cand = rng.choice(r, size=trials, p=p / total) if total > 0 else rng.integers(r, size=trials)  # [t]
+        dc = (2 - 2 * (x[torch.as_tensor(cand, device=x.device)] @ x.T)).clamp_min(0).double()  # [t, R]
+        nd = torch.minimum(d2[None], dc)  # [t, R]
+        best = int(nd.sum(dim=1).argmin())
+        centers.append(x[int(cand[best])])
+        d2 = nd[best]
     return torch.stack(centers)  # [k, D]
 
 
