@@ -101,6 +101,7 @@ stage1:  # paper: 30k iterations, appearance only for the first 15k, then jointl
   sh_degree_interval: 1000
   lambda_ld: 0.01
   lambda_sem_alpha: 0.01
+  sem_opacity_start: appearance
   ssim_lambda: 0.2
   pe_freqs: 10
   field_width: 128
@@ -189,6 +190,7 @@ profiles:
       reset_every: 100000
       sh_degree: 1
       sh_degree_interval: 100
+      field_lr: 0.003  # the short schedule's 300 joint iterations (paper: 15k at 1e-3)
       log_every: 20
       ckpt_every: 100
     stage2:

@@ -140,16 +140,19 @@ def write_pictures(folder: Path, q, pairs: list[PairScore]) -> int:
     folder.mkdir(parents=True, exist_ok=True)
     frames, rgb, rel = q.names("frames"), q.array("rgb"), q.array("relevancy")
     pf, gt, pred3d = q["pair_frame"], q.array("gt"), q.array("pred3d")
+    ceil3d = q.array("ceiling_pred3d") if "ceiling_pred3d" in q else None
     n = 0
     for fi, stem in enumerate(frames):
         rows = []
         for i in np.flatnonzero(pf == fi).tolist():
             p = pairs[i]
             heat = np.asarray(rel[i, p.r2d.level], np.float32)
+            ceil = "" if p.c2d is None else f" | ceiling 2D {p.c2d.iou:.2f}, 3D {p.c3d.iou:.2f}"
             rows.append(eval_panel(np.asarray(rgb[fi]), np.asarray(gt[i]), heat, p.r2d.pred_mask,
                                    np.asarray(pred3d[i]),
                                    f"{p.category}: 2D IoU {p.r2d.iou:.2f} {'hit' if p.r2d.hit else 'miss'}, "
-                                   f"3D IoU {p.r3d.iou:.2f} ({p.n_selected} Gaussians)"))
+                                   f"3D IoU {p.r3d.iou:.2f} ({p.n_selected} Gaussians){ceil}",
+                                   ceiling3d=None if ceil3d is None else np.asarray(ceil3d[i])))
         if rows:
             wmax = max(r.shape[1] for r in rows)
             rows = [np.pad(r, ((0, 0), (0, wmax - r.shape[1]), (0, 0))) for r in rows]

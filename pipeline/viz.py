@@ -117,9 +117,10 @@ def _resize(tile: np.ndarray, width: int | None) -> np.ndarray:
 
 def eval_panel(rgb: np.ndarray, gt_mask: np.ndarray | None, relevancy: np.ndarray | None,
                pred2d: np.ndarray | None, pred3d: np.ndarray | None, title: str,
-               labels: Sequence[str] = ("RGB", "GT", "relevancy", "2D prediction", "3D prediction"),
-               tile_width: int | None = None) -> np.ndarray:
-    """Side by side: RGB | GT overlay | relevancy heatmap | 2D prediction | 3D prediction, labels and a title on top.
+               labels: Sequence[str] = ("RGB", "GT", "relevancy", "2D prediction", "3D prediction", "3D ceiling"),
+               tile_width: int | None = None, ceiling3d: np.ndarray | None = None) -> np.ndarray:
+    """Side by side: RGB | GT overlay | relevancy heatmap | 2D prediction | 3D prediction [| 3D ceiling: the
+    same protocol on perfect per-Gaussian labels], labels and a title on top.
 
     Any of the masks/maps may be None (drawn as a grey "n/a" tile). Returns uint8 [H', W', 3].
     """
@@ -134,6 +135,9 @@ def eval_panel(rgb: np.ndarray, gt_mask: np.ndarray | None, relevancy: np.ndarra
         mask_overlay(base, pred3d, PRED3D_COLOR) if pred3d is not None else blank,
     ]
     missing = [gt_mask is None, relevancy is None, pred2d is None, pred3d is None]
+    if ceiling3d is not None:
+        tiles.append(mask_overlay(base, ceiling3d, PRED3D_COLOR))
+        missing.append(False)
     names = list(labels) + [""] * (len(tiles) - len(labels))
     out_tiles = []
     for i, t in enumerate(tiles):

@@ -37,16 +37,68 @@ def test_stage1_quality(demo):
     assert m["psnr"] >= 21.0 and m["ssim"] >= 0.75 and m["ld_cos"] >= 0.90, m
 
 
+LERF_SCENES = ("demo", "eval_mixed", "eval_large")  # params.yaml: three layouts and object sets, demo profile
+
+
+def _metrics(root: Path, scene: str) -> dict:
+    return json.loads((root / "data" / "metrics" / f"{scene}.json").read_text())
+
+
 @pytest.mark.slow
-def test_benchmark_metrics(demo):
-    m = json.loads((demo / "data" / "metrics" / "demo.json").read_text())
-    # measured: 2D mIoU 0.42, localization 0.42, 3D mIoU 0.28, Acc@0.25 0.38, point mIoU 0.76 (24 queries)
-    assert m["lerf2d"]["n_pairs"] == 24 and m["lerf3d"]["n_pairs"] == 24
-    assert m["lerf2d"]["miou"] >= 0.30 and m["lerf2d"]["loc_acc"] >= 0.30, m["lerf2d"]
-    assert m["lerf3d"]["miou"] >= 0.20 and m["lerf3d"]["acc_25"] >= 0.25, m["lerf3d"]
+@pytest.mark.parametrize("scene", LERF_SCENES)
+def test_lerf_scene_quality_against_its_ceiling(demo, scene):
+    """Every generated LERF-layout scene: >= 60 (frame, query) pairs on held-out views, the protocol's ceiling on
+    perfect features, and the trained answers measured against it (thresholds: BENCHMARKS.md "Right answers")."""
+    m = _metrics(demo, scene)
+    assert m["lerf2d"]["n_pairs"] >= 60 and m["lerf3d"]["n_pairs"] >= 60
+    c = m["ceiling"]
+    assert c["lerf3d"]["acc_25"] == 1.0, c  # every present object is found with perfect features
+    assert c["lerf3d"]["miou"] >= CEIL_3D and c["lerf2d"]["miou"] >= CEIL_2D, c
+    assert m["of_ceiling"]["lerf3d_miou"] >= OF_CEIL_3D, m["of_ceiling"]
+    assert m["of_ceiling"]["lerf2d_miou"] >= OF_CEIL_2D, m["of_ceiling"]
+    assert m["lerf3d"]["miou"] >= MIN_3D and m["lerf3d"]["acc_25"] >= MIN_ACC25, m["lerf3d"]
+    nm = m["no_match"]  # phrases sharing no word with the scene: each "no match", nothing selected
+    assert nm["n_phrases"] >= 30 and nm["n_no_match"] == nm["n_phrases"] and nm["gaussians_selected"] == 0, nm
+    assert nm["max_relevancy"] < 0.5, nm
+
+
+@pytest.mark.slow
+def test_demo_3d_miou_does_not_regress(demo):
+    """The demo's 3D mIoU may not drop more than 0.05 below the committed value (git HEAD's data/metrics)."""
+    r = subprocess.run(["git", "show", "HEAD:data/metrics/demo.json"], cwd=demo, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    committed = json.loads(r.stdout)["lerf3d"]["miou"]
+    now = _metrics(demo, "demo")["lerf3d"]["miou"]
+    assert now >= committed - 0.05, (now, committed)
+
+
+@pytest.mark.slow
+def test_ask_says_no_match_and_finds_what_is_there(demo, tmp_path):
+    """`opengaff ask`: an absent phrase prints "no match" and writes empty masks; a present one selects Gaussians."""
+    import numpy as np
+    from PIL import Image
+
+    env = dict(os.environ, OPENGAFF_PLAIN_PROGRESS="1")
+    for text, present in (("spaceship", False), ("white plate", True)):
+        out = tmp_path / text.replace(" ", "_")
+        r = subprocess.run([str(BIN / "opengaff"), "ask", "demo", text, "--out", str(out)], cwd=demo, env=env,
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        ans = json.loads((out / "answer.json").read_text())
+        m2, m3 = (np.asarray(Image.open(out / f"mask{k}.png")) > 0 for k in ("2d", "3d"))
+        if present:
+            assert ans["matched"] and ans["n_selected"] > 0 and m2.any() and m3.any(), ans
+        else:
+            assert "no match" in r.stdout and not ans["matched"] and ans["n_selected"] == 0, (r.stdout, ans)
+            assert not m2.any() and not m3.any()
+
+
+@pytest.mark.slow
+def test_demo_pictures_and_points(demo):
+    m = _metrics(demo, "demo")
     assert m["points"]["scene"]["miou"] >= 0.60, m["points"]
-    pictures = sorted((demo / "data" / "artifacts" / "demo" / "pictures").glob("*.png"))
-    assert [p.stem for p in pictures] == ["frame_00005", "frame_00013", "frame_00021"]
+    pictures = sorted((demo / "data" / "artifacts" / "demo" / "pictures").glob("frame_*.png"))
+    assert [p.stem for p in pictures] == [f"frame_{i:05d}" for i in range(1, 41, 5)]  # the held-out label frames
 
 
 @pytest.mark.slow

@@ -47,6 +47,8 @@ class Stage1Config:
     sh_degree_interval: int = 1000
     init_opacity: float = 0.1
     init_sem_opacity: float = 0.1
+    # at feature_start: "appearance" copies each Gaussian's opacity into its semantic opacity; "keep" leaves it
+    sem_opacity_start: Literal["appearance", "keep"] = "appearance"
     init_scale: float = 1.0
     ssim_lambda: float = 0.2
     near_plane: float = 0.01
@@ -154,6 +156,8 @@ class Stage1Config:
             bad("ld_supervision", "must be 'ld' or 'contrastive'")
         if self.field_visible_only not in ("auto", "always", "never"):
             bad("field_visible_only", "must be 'auto', 'always' or 'never'")
+        if self.sem_opacity_start not in ("appearance", "keep"):
+            bad("sem_opacity_start", "must be 'appearance' or 'keep'")
         if self.feature_source not in ("field", "per_gaussian"):
             bad("feature_source", "must be 'field' or 'per_gaussian'")
         for name in ("absgrad", "revised_opacity", "fix_opacity_reset", "field_bf16", "frozen_points",

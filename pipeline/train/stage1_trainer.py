@@ -213,6 +213,12 @@ class Stage1Trainer:
         if joint:
             if step == cfg.feature_start:
                 self.field.set_bounds(self.params["means"])
+                if cfg.sem_opacity_start == "appearance" and cfg.semantic_opacity:
+                    # the joint phase starts with every surface semantically as opaque as it looks, so L_LD
+                    # reaches the field on every visible Gaussian; from 0.1, small objects' Gaussians stayed
+                    # transparent (their neighbours drew their pixels) and their m_i were never learned
+                    with torch.no_grad():
+                        self.params["sem_opacities"].copy_(self.params["opacities"])
             level = self.level_for_step(step)
             sem, sem_alpha = self.render_ld(cams, level, with_alpha=True)  # [B, H, W, d], [B, H, W, 1]
             if cfg.ld_supervision == "contrastive":
