@@ -107,6 +107,7 @@ stage1:  # paper: 30k iterations, appearance only for the first 15k, then jointl
   field_width: 128
   field_layers: 3
   field_contract: true
+  field_lr: 1.0e-3
   levels: [s, m, l]
   ld_dim: 16
   batch_size: 1
