@@ -246,7 +246,17 @@ def oracle_ceiling(model, views, scene_dir: Path, frames: list[EvalFrame], text,
     Ks = torch.as_tensor(views["K"][train], device=device)
     w2c = torch.as_tensor(views["w2c"][train], device=device)
     labels = oracle_labels(g, Ks, w2c, [id_map(names[v], H, W) for v in train.tolist()], W, H)
-    eval_maps = [id_map(names[f.view], f.labels.height, f.labels.width) for f in frames]
+    label_masks = Path(scene_dir) / "oracle" / "label_masks"  # id maps at the label resolution, where written
+
+    def label_map(f: EvalFrame) -> np.ndarray:
+        p = label_masks / f"{f.labels.stem}.png"
+        if p.is_file():
+            ids = read_id_map(p)
+            if ids.shape == (f.labels.height, f.labels.width):
+                return ids
+        return id_map(names[f.view], f.labels.height, f.labels.width)
+
+    eval_maps = [label_map(f) for f in frames]
     return Ceiling(read_objects(Path(scene_dir)), labels, eval_maps, text)
 
 

@@ -127,7 +127,8 @@ def write_lerf_scene(out_dir: Path, cfg: SynthConfig, workers: int = 1) -> Synth
     eval_set = set(cfg.label_frames())
     n_label_objects = 0
     with atomic_dir(out_dir) as tmp:
-        for sub in ("images", "sparse/0", "label", "oracle/masks"):
+        for sub in ("images", "sparse/0", "label", "oracle/masks") + (("oracle/label_masks",) if cfg.label_scale > 1
+                                                                     else ()):
             (tmp / sub).mkdir(parents=True)
         rec = pycolmap.Reconstruction()
         rec.add_camera_with_trivial_rig(camera_model(cfg))
@@ -140,12 +141,19 @@ def write_lerf_scene(out_dir: Path, cfg: SynthConfig, workers: int = 1) -> Synth
             write_png(tmp / "images" / name, rgb)
             write_png(tmp / "oracle" / "masks" / f"{stem}.png", ids)
             if v + 1 in eval_set:
-                objs = frame_objects(ids, scene.names)
+                lrgb, lids, lw, lh = rgb, ids, cfg.width, cfg.height
+                if cfg.label_scale > 1:  # the same view cast again at the label resolution
+                    s = cfg.label_scale
+                    lw, lh = cfg.width * s, cfg.height * s
+                    lcam = SynthCamera(K=np.diag([s, s, 1.0]) @ cam.K, w2c=cam.w2c, width=lw, height=lh)
+                    lrgb, lids = render_hits(scene, lcam, cast(scene, lcam))
+                    write_png(tmp / "oracle" / "label_masks" / f"{stem}.png", lids)
+                objs = frame_objects(lids, scene.names)
                 n_label_objects += len(objs)
                 write_json(tmp / "label" / f"{stem}.json",
-                           {"info": {"name": f"{stem}.jpg", "width": cfg.width, "height": cfg.height},
+                           {"info": {"name": f"{stem}.jpg", "width": lw, "height": lh},
                             "objects": objs}, indent=None)
-                write_jpg(tmp / "label" / f"{stem}.jpg", rgb, cfg.jpeg_quality)
+                write_jpg(tmp / "label" / f"{stem}.jpg", lrgb, cfg.jpeg_quality)
             pix = sample_pixels(hits, ids, budgets[v], cfg.object_point_frac, rng)
             ii, jj = np.divmod(pix, cfg.width)
             kp = np.stack([jj + 0.5, ii + 0.5], axis=1).astype(np.float64)  # [n, 2] COLMAP pixel coords

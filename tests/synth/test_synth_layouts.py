@@ -220,3 +220,29 @@ def test_write_layout_scene(tmp_path: Path) -> None:
     write_lerf_scene(d, SynthConfig(n_views=3, width=32, height=24, n_points=50))
     conf = json.loads((d / "scene.json").read_text())["config"]
     assert not {"layout", "n_label_frames", "label_stride"} & set(conf)
+
+
+def test_label_scale_renders_label_frames_at_a_multiple(tmp_path):
+    """label_scale 2: label JSON/JPG and oracle/label_masks at twice the image size, same view (the 2x id map
+    pooled 2x2 agrees with the 1x id map on most pixels); images and oracle/masks stay at 1x."""
+    import json
+
+    import cv2
+
+    from pipeline.synth import SynthConfig
+    from pipeline.synth.lerf import write_lerf_scene
+
+    cfg = SynthConfig(n_views=4, width=40, height=30, n_points=200, label_stride=2, label_scale=2)
+    write_lerf_scene(tmp_path / "s", cfg)
+    for f in (1, 3):
+        stem = f"frame_{f:05d}"
+        info = json.loads((tmp_path / "s" / "label" / f"{stem}.json").read_text())["info"]
+        assert (info["width"], info["height"]) == (80, 60)
+        big = cv2.imread(str(tmp_path / "s" / "oracle" / "label_masks" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        small = cv2.imread(str(tmp_path / "s" / "oracle" / "masks" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert big.shape == (60, 80) and small.shape == (30, 40)
+        assert (big[::2, ::2] == small).mean() > 0.85 and len(set(np.unique(big)) & set(np.unique(small))) >= 3
+        assert cv2.imread(str(tmp_path / "s" / "label" / f"{stem}.jpg")).shape[:2] == (60, 80)
+    assert cv2.imread(str(tmp_path / "s" / "images" / "frame_00001.png")).shape[:2] == (30, 40)
+    with pytest.raises(ParamError, match="label_scale"):
+        SynthConfig(label_scale=0).validate()
