@@ -30,6 +30,7 @@ import yaml
 
 from bench.common import ROOT, Report, parser, peak_memory, setup, wall
 from pipeline.synth import SynthConfig, write_lerf_scene
+from pipeline.synth.config import config_record
 
 PREP = ("import_scene", "segment", "embed", "pca", "codebook")
 TARGETS = {"stage1": "<= 6 min", "stage2": "<= 60 s", "total": "<= 7 min", "peak": "<= 8 GB"}
@@ -52,7 +53,7 @@ def synth_config(smoke: bool, seed: int, n_views: int | None) -> SynthConfig:
 def ensure_scene(scene_dir: Path, cfg: SynthConfig, device: torch.device) -> float | None:
     """Generate the scene unless scene.json says it was made with this config; -> seconds spent (None: cached)."""
     meta = scene_dir / "scene.json"
-    want = json.loads(json.dumps(asdict(cfg)))
+    want = config_record(cfg)
     if meta.is_file() and json.loads(meta.read_text()).get("config") == want:
         return None
     with wall(device) as w:

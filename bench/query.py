@@ -31,7 +31,7 @@ from bench.common import (Report, lerf_cameras_np, parser, peak_memory, profile_
                           setup, time_fn, wall)
 from pipeline.models.attention import CodebookAttention
 from pipeline.models.field import GaussianFeatureField
-from pipeline.query import (Selection3DConfig, gaussian_relevancy, language_features, relevancy_maps,
+from pipeline.query import (Selection3DConfig, gaussian_relevancy, knn_indices, language_features, relevancy_maps,
                             render_selection_mask, select_gaussians)
 from pipeline.train.stage1 import gaussian_ld_features, render_ld
 from pipeline.train.stage1_eval import render_features
@@ -154,9 +154,15 @@ def main(argv: list[str] | None = None) -> dict:
         rep.add("m_i_ms", "per-Gaussian codes m_i, 3 levels (once per scene)", t.median, "ms", extra=t.as_dict())
         m_levels = codes()
         sel_cfg = Selection3DConfig()
+        t = time_fn(lambda: knn_indices(g["means"], sel_cfg.smooth_k), dev, warmup=0, iters=1, repeats=1)
+        rep.add("knn_ms", f"{sel_cfg.smooth_k} nearest Gaussians for the relevancy smoothing (once per scene, "
+                "scipy cKDTree on the CPU)", t.median, "ms", extra=t.as_dict())
+        neighbors = knn_indices(g["means"], sel_cfg.smooth_k)  # [N, k]
+        support = torch.ones(n, device=dev)  # every Gaussian a candidate (no stage-1 support in a synthetic bench)
 
         def query3d():
-            return select_gaussians(gaussian_relevancy(m_levels, mods, pos, neg), sel_cfg)
+            return select_gaussians(gaussian_relevancy(m_levels, mods, pos, neg), sel_cfg, support=support,
+                                    neighbors=neighbors)
 
         t = time_fn(query3d, dev, warmup=warm, iters=iters, repeats=reps)
         rep.add("query3d_ms", f"3D query: relevancy over {n:,} Gaussians x 3 levels + selection", t.median, "ms",

@@ -145,3 +145,17 @@ def _bad(name: str, why: str, value: object) -> None:
 def _range(name: str, v: object, lo: float, hi: float) -> None:
     if not _num(v) or not lo <= v <= hi:  # type: ignore[operator]
         _bad(name, f"must be in [{lo}, {hi}]", v)
+
+
+def config_record(cfg: SynthConfig) -> dict:
+    """The config as scene.json records it (JSON types; OMIT_IF_DEFAULT fields left out at their defaults), so a
+    reader can tell whether a scene on disk was made with `cfg` by comparing this with scene.json's "config"."""
+    from dataclasses import asdict
+    import json
+
+    conf = json.loads(json.dumps(asdict(cfg)))
+    for name in OMIT_IF_DEFAULT:
+        if conf[name] == SynthConfig.__dataclass_fields__[name].default:
+            del conf[name]
+    return conf
+

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +13,7 @@ import pycolmap
 
 from pipeline.errors import ParamError
 from pipeline.progress import log, track
-from pipeline.synth.config import OMIT_IF_DEFAULT, SynthConfig
+from pipeline.synth.config import SynthConfig, config_record
 from pipeline.synth.geometry import SceneGeometry
 from pipeline.synth.io import atomic_dir, write_jpg, write_json, write_png
 from pipeline.synth.labels import frame_objects
@@ -188,11 +188,7 @@ def scene_description(cfg: SynthConfig, scene: SceneGeometry, extra: dict | None
         objs.append({"id": oid, "name": name,
                      "primitives": [{"kind": p.kind, "center": list(p.center), "size": list(p.size),
                                      "rgb": list(p.material.rgb), "pattern": p.material.pattern} for p in prims]})
-    conf = asdict(cfg)
-    for name in OMIT_IF_DEFAULT:
-        if conf[name] == SynthConfig.__dataclass_fields__[name].default:
-            del conf[name]
-    d = {"generator": "pipeline.synth", "format_version": 1, "config": conf,
+    d = {"generator": "pipeline.synth", "format_version": 1, "config": config_record(cfg),
          "label_frames": list(cfg.label_frames()) if cfg.kind == "lerf" else [],
          "camera": {"model": "PINHOLE", "width": cfg.width, "height": cfg.height, "fx": K[0, 0], "fy": K[1, 1],
                     "cx": K[0, 2], "cy": K[1, 2], "convention": "OpenCV, w2c = COLMAP cam_from_world"},
