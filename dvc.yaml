@@ -202,6 +202,7 @@ stages:
         - data/artifacts/${key}/stage2.zarr
         - stages/query.py
         - pipeline/evaluation.py
+        - pipeline/ceiling.py
         - pipeline/query.py
         - pipeline/relevance.py
         - pipeline/labels.py

@@ -196,7 +196,8 @@ def smooth_knn(rel: Tensor, neighbors: Tensor) -> Tensor:
     k = neighbors.shape[1]
     rows = torch.arange(N, device=rel.device).repeat_interleave(k)                   # [N k]
     avg = torch.sparse_coo_tensor(torch.stack([rows, neighbors.reshape(-1).to(rel.device)]),
-                                  torch.full((N * k,), 1.0 / k, device=rel.device), (N, N))
+                                  torch.full((N * k,), 1.0 / k, device=rel.device), (N, N),
+                                  check_invariants=False)  # indices are in range by construction
     x = rel.permute(1, 0, 2).reshape(N, L * Q).float()                              # [N, L*Q]
     mean = torch.sparse.mm(avg, x).reshape(N, L, Q).permute(1, 0, 2)                 # [L, N, Q]
     return 0.5 * (rel.float() + mean)

@@ -38,6 +38,11 @@ def test_stage1_quality(demo):
 
 
 LERF_SCENES = ("demo", "eval_mixed", "eval_large")  # params.yaml: three layouts and object sets, demo profile
+# floors under the figures measured on the 2-core CPU (BENCHMARKS.md "Right answers"; seeds 0-2 on demo): ceilings
+# 2D 0.82-0.87, 3D 0.87-0.90; of ceiling 2D 0.95-0.99, 3D 0.92-0.99; 3D mIoU 0.80-0.89, Acc@0.25 0.98-1.0
+CEIL_2D, CEIL_3D = 0.75, 0.80
+OF_CEIL_2D, OF_CEIL_3D = 0.88, 0.85
+MIN_3D, MIN_ACC25 = 0.75, 0.9
 
 
 def _metrics(root: Path, scene: str) -> dict:
