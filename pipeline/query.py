@@ -127,7 +127,7 @@ class Selection3DConfig:
     """
 
     rule: str = "gap"
-    gap: float = 0.2
+    gap: float = 0.15
     smooth_k: int = 10
     tau: float = 0.6                      # rule "minmax" (VALA scripts/eval_lerf_ovs_3d.sh)
     no_match: float = 0.5
