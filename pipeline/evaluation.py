@@ -186,12 +186,11 @@ class SceneQuerier:
 
 
 @torch.no_grad()
-def answer_frames(model, decoders, text, frames: list[EvalFrame], K: np.ndarray, w2c: np.ndarray,
-                  view_hw: tuple[int, int], cfg: QueryConfig, device,
-                  ceiling: Ceiling | None = None) -> list[FrameAnswer]:
+def answer_frames(sq: SceneQuerier, frames: list[EvalFrame], K: np.ndarray, w2c: np.ndarray,
+                  view_hw: tuple[int, int], ceiling: Ceiling | None = None) -> list[FrameAnswer]:
     """2D relevancy (per level) and the 3D selection rendered to a mask, for every (frame, category); with
     `ceiling`, the same protocol on perfect features beside them."""
-    sq = SceneQuerier(model, decoders, text, cfg, device)
+    cfg, device = sq.cfg, sq.device
     out = []
     with Progress(len(frames), "query frames", unit="frames") as prog:
         for fr in frames:

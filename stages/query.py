@@ -36,11 +36,11 @@ def run(ctx: StageContext) -> None:
     ceiling = None
     if embed.backend == "oracle" and (ctx.paths.scene_dir / "oracle" / "masks").is_dir() and frames:
         ceiling = oracle_ceiling(model, views, ctx.paths.scene_dir, frames, text, device)
-    answers = answer_frames(model, decoders, text, frames, views["K"], views["w2c"], (H, W), cfg, device, ceiling)
+    sq = SceneQuerier(model, decoders, text, cfg, device)  # m_i and the kNN once, for every query below
+    answers = answer_frames(sq, frames, views["K"], views["w2c"], (H, W), ceiling)
     scene_names = set(read_objects(ctx.paths.scene_dir).values()) if objects.is_file() else set()
     scene_names |= {c.category for fr in frames for c in fr.labels.categories}
-    absent = ask_absent(SceneQuerier(model, decoders, text, cfg, device),
-                        absent_in_scene(cfg.absent_phrases, scene_names))
+    absent = ask_absent(sq, absent_in_scene(cfg.absent_phrases, scene_names))
     lists = []
     if "point_labels" in views:
         if views.attrs["kind"] == "scannet":

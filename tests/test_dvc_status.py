@@ -65,26 +65,29 @@ def _ran(out: str) -> set[str]:
 def test_param_change_reruns_only_descendants(workspace):
     """DVC lists the stage whose declared params changed; `dvc repro` then runs it and exactly its descendants."""
     orig = (workspace / "params.yaml").read_text()
+    scenes = yaml.safe_load(orig)["scenes"]
+    demo = sorted(s for s, prof in scenes.items() if prof == "demo")  # every scene of the edited profile
+    assert "demo" in demo and len(demo) >= 2
     try:
         _edit(workspace, ["profiles", "demo", "stage2", "lambda_entropy"], 0.01)
-        assert _stale(workspace) == {"stage2@demo"}
-        r = _dvc(workspace, "repro", "--no-run-cache")
+        assert _stale(workspace) == {f"stage2@{s}" for s in demo}
+        r = _dvc(workspace, "repro", "--no-run-cache", "metrics@demo")  # one scene's chain is enough to see it
         assert r.returncode == 0, r.stderr[-2000:]
         assert _ran(r.stdout) == {"stage2@demo", "query@demo", "metrics@demo"}
-        assert _stale(workspace) == set()
+        assert _stale(workspace) == {f"stage2@{s}" for s in demo if s != "demo"}
         (workspace / "params.yaml").write_text(orig)
         r = _dvc(workspace, "repro")  # back to the original value: restored from the run-cache
         assert r.returncode == 0 and _stale(workspace) == set(), r.stderr[-2000:]
         _edit(workspace, ["profiles", "demo", "pca", "dim"], 8)
-        assert _stale(workspace) == {"pca@demo"}
+        assert _stale(workspace) == {f"pca@{s}" for s in demo}
         (workspace / "params.yaml").write_text(orig)
         _edit(workspace, ["stage1", "lambda_ld"], 0.02)  # a paper default both demo profiles inherit
-        assert _stale(workspace) == {"stage1@demo", "stage1@demo_scannet"}
+        assert _stale(workspace) == {f"stage1@{s}" for s in scenes}
         (workspace / "params.yaml").write_text(orig)
         _edit(workspace, ["profiles", "paper", "stage1", "iterations"], 100)  # another profile: demo unaffected
         assert _stale(workspace) == set()
         (workspace / "params.yaml").write_text(orig)
         _edit(workspace, ["metrics", "protocol"], "langsplatv2")
-        assert _stale(workspace) == {"metrics@demo", "metrics@demo_scannet"}
+        assert _stale(workspace) == {f"metrics@{s}" for s in scenes}
     finally:
         (workspace / "params.yaml").write_text(orig)
