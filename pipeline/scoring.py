@@ -60,6 +60,7 @@ def score_pairs(q, cfg: MetricsConfig) -> list[PairScore]:
     pf, bp, boxes = q["pair_frame"], q["box_pair"], q["boxes"]
     rel, gt, pred3d, nsel = q.array("relevancy"), q.array("gt"), q.array("pred3d"), q["n_selected"]
     ceiling = "ceiling_relevancy" in q
+    c_rel, c_pred = (q.array("ceiling_relevancy"), q.array("ceiling_pred3d")) if ceiling else (None, None)
     out = []
 
     matched = q["matched"]
@@ -74,8 +75,7 @@ def score_pairs(q, cfg: MetricsConfig) -> list[PairScore]:
         r2, r3 = score(rel[i], np.asarray(pred3d[i]), g, frames[pf[i]], c, bool(matched[i]))
         c2 = c3 = None
         if ceiling:
-            c2, c3 = score(q.array("ceiling_relevancy")[i], np.asarray(q.array("ceiling_pred3d")[i]), g,
-                           frames[pf[i]], c)
+            c2, c3 = score(c_rel[i], np.asarray(c_pred[i]), g, frames[pf[i]], c)
         out.append(PairScore(frames[pf[i]], c, r2, r3, int(nsel[i]), c2, c3))
     return out
 
