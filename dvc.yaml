@@ -6,9 +6,9 @@ stages:
     do:
       cmd: opengaff synth ${key}
       deps:
-        - pipeline/synth
-        - pipeline/ply.py
         - stages/synth.py
+        - pipeline/scene/ply.py
+        - pipeline/synth
       params:
         - synth.${key}
       outs:
@@ -21,15 +21,15 @@ stages:
       deps:
         - data/scenes/${key}
         - stages/check.py
-        - pipeline/preflight.py
-        - pipeline/scene.py
-        - pipeline/undistort.py
-        - pipeline/labels.py
-        - pipeline/segmentation.py
-        - pipeline/embedding.py
-        - pipeline/encoders
-        - pipeline/maskpack.py
-        - pipeline/resume.py
+        - pipeline/core/resume.py
+        - pipeline/preprocess/embedding.py
+        - pipeline/preprocess/encoders
+        - pipeline/preprocess/maskpack.py
+        - pipeline/preprocess/segmentation.py
+        - pipeline/scene/labels.py
+        - pipeline/scene/lerf.py
+        - pipeline/scene/preflight.py
+        - pipeline/scene/undistort.py
       params:
         - base
         - import
@@ -50,12 +50,12 @@ stages:
         - data/artifacts/${key}/check.json
         - data/scenes/${key}
         - stages/import_scene.py
-        - pipeline/scene.py
-        - pipeline/undistort.py
-        - pipeline/scannet.py
-        - pipeline/ply.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
+        - pipeline/scene/lerf.py
+        - pipeline/scene/ply.py
+        - pipeline/scene/scannet.py
+        - pipeline/scene/undistort.py
       params:
         - base
         - import
@@ -72,12 +72,15 @@ stages:
         - data/scenes/${key}
         - data/artifacts/${key}/views.zarr
         - stages/segment.py
-        - pipeline/segmentation.py
-        - pipeline/encoders
-        - pipeline/maskpack.py
-        - pipeline/resume.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/core/resume.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
+        - pipeline/preprocess/encoders/base.py
+        - pipeline/preprocess/encoders/nms.py
+        - pipeline/preprocess/encoders/oracle.py
+        - pipeline/preprocess/encoders/sam.py
+        - pipeline/preprocess/maskpack.py
+        - pipeline/preprocess/segmentation.py
       params:
         - base
         - segment
@@ -95,12 +98,15 @@ stages:
         - data/artifacts/${key}/views.zarr
         - data/artifacts/${key}/masks.zarr
         - stages/embed.py
-        - pipeline/embedding.py
-        - pipeline/encoders
-        - pipeline/maskpack.py
-        - pipeline/resume.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/core/resume.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
+        - pipeline/preprocess/embedding.py
+        - pipeline/preprocess/encoders/base.py
+        - pipeline/preprocess/encoders/clip.py
+        - pipeline/preprocess/encoders/crops.py
+        - pipeline/preprocess/encoders/oracle.py
+        - pipeline/preprocess/maskpack.py
       params:
         - base
         - embed
@@ -116,9 +122,9 @@ stages:
       deps:
         - data/artifacts/${key}/features.zarr
         - stages/pca.py
-        - pipeline/pca.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
+        - pipeline/preprocess/pca.py
       params:
         - base
         - pca
@@ -134,9 +140,9 @@ stages:
       deps:
         - data/artifacts/${key}/features.zarr
         - stages/codebook.py
-        - pipeline/codebook.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
+        - pipeline/preprocess/codebook.py
       params:
         - base
         - codebook
@@ -159,14 +165,28 @@ stages:
         - data/artifacts/${key}/masks.zarr
         - data/artifacts/${key}/pca.zarr
         - stages/stage1.py
-        - pipeline/train
-        - pipeline/models
-        - pipeline/ply.py
-        - pipeline/render
-        - pipeline/losses.py
-        - pipeline/supervision.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
+        - pipeline/models/field.py
+        - pipeline/models/gaussians.py
+        - pipeline/render/__init__.py
+        - pipeline/render/fused.py
+        - pipeline/render/gsplat_backend.py
+        - pipeline/render/inputs.py
+        - pipeline/render/projection.py
+        - pipeline/render/scene.py
+        - pipeline/render/sh.py
+        - pipeline/render/tiles.py
+        - pipeline/render/torch_backend.py
+        - pipeline/render/weights.py
+        - pipeline/scene/ply.py
+        - pipeline/train/losses.py
+        - pipeline/train/stage1.py
+        - pipeline/train/stage1_config.py
+        - pipeline/train/stage1_eval.py
+        - pipeline/train/stage1_strategy.py
+        - pipeline/train/stage1_trainer.py
+        - pipeline/train/supervision.py
       params:
         - base
         - stage1
@@ -195,14 +215,20 @@ stages:
         - data/artifacts/${key}/codebook.zarr
         - data/artifacts/${key}/stage1.zarr
         - stages/stage2.py
-        - pipeline/train
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
         - pipeline/models
-        - pipeline/render
-        - pipeline/losses.py
-        - pipeline/trained.py
-        - pipeline/supervision.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/render/__init__.py
+        - pipeline/render/fused.py
+        - pipeline/render/gsplat_backend.py
+        - pipeline/render/inputs.py
+        - pipeline/render/projection.py
+        - pipeline/render/scene.py
+        - pipeline/render/sh.py
+        - pipeline/render/tiles.py
+        - pipeline/render/torch_backend.py
+        - pipeline/train/stage2.py
+        - pipeline/train/supervision.py
       params:
         - base
         - stage2
@@ -231,25 +257,34 @@ stages:
         - data/artifacts/${key}/stage1.zarr
         - data/artifacts/${key}/stage2.zarr
         - stages/query.py
-        - pipeline/evaluation.py
-        - pipeline/ceiling.py
-        - pipeline/query.py
-        - pipeline/relevance.py
-        - pipeline/labels.py
-        - pipeline/embedding.py
-        - pipeline/encoders
-        - pipeline/maskpack.py
-        - pipeline/resume.py
-        - pipeline/scene.py
-        - pipeline/undistort.py
-        - pipeline/losses.py
-        - pipeline/trained.py
-        - pipeline/train
-        - pipeline/models
-        - pipeline/render
+        - pipeline/core/resume.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
         - pipeline/metrics/classes.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/models
+        - pipeline/preprocess/embedding.py
+        - pipeline/preprocess/encoders/base.py
+        - pipeline/preprocess/encoders/clip.py
+        - pipeline/preprocess/encoders/crops.py
+        - pipeline/preprocess/encoders/oracle.py
+        - pipeline/preprocess/maskpack.py
+        - pipeline/query/answer.py
+        - pipeline/query/ceiling.py
+        - pipeline/query/relevancy.py
+        - pipeline/query/scores.py
+        - pipeline/render/__init__.py
+        - pipeline/render/fused.py
+        - pipeline/render/gsplat_backend.py
+        - pipeline/render/inputs.py
+        - pipeline/render/projection.py
+        - pipeline/render/scene.py
+        - pipeline/render/sh.py
+        - pipeline/render/tiles.py
+        - pipeline/render/torch_backend.py
+        - pipeline/render/weights.py
+        - pipeline/scene/labels.py
+        - pipeline/scene/lerf.py
+        - pipeline/scene/undistort.py
       params:
         - base
         - query
@@ -267,14 +302,16 @@ stages:
       deps:
         - data/artifacts/${key}/query.zarr
         - stages/metrics.py
-        - pipeline/scoring.py
-        - pipeline/metrics
-        - pipeline/models/ply.py
-        - pipeline/ply.py
-        - pipeline/labels.py
-        - pipeline/viz.py
-        - pipeline/store.py
-        - pipeline/schemas.py
+        - pipeline/core/schemas.py
+        - pipeline/core/store.py
+        - pipeline/core/viz.py
+        - pipeline/metrics/classes.py
+        - pipeline/metrics/lerf2d.py
+        - pipeline/metrics/lerf3d.py
+        - pipeline/metrics/points.py
+        - pipeline/metrics/report.py
+        - pipeline/scene/labels.py
+        - pipeline/scene/ply.py
       params:
         - base
         - metrics

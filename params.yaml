@@ -132,7 +132,7 @@ stage2:  # paper: 10k iterations, 32,768 sampled pixels, d_h 128, lambda_entropy
   ckpt_every: 1000
 
 query:
-  selection:  # pipeline/query.py Selection3DConfig; gap and no_match measured in BENCHMARKS.md ("Right answers")
+  selection:  # pipeline/query/scores.py Selection3DConfig; gap and no_match measured in BENCHMARKS.md ("Right answers")
     rule: gap
     gap: 0.15
     smooth_k: 10

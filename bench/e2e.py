@@ -79,7 +79,7 @@ def write_params(root: Path, scene: str, device: torch.device, smoke: bool) -> P
 
 def run_stage(module: str, scene: str, params: Path, root: Path, device: torch.device) -> tuple[float, float | None]:
     """One stage, in-process as the CLI runs it -> (wall seconds, peak GPU GB or None)."""
-    from pipeline.cli import make_context
+    from pipeline.core.context import make_context
 
     mod = importlib.import_module(f"stages.{module}")
     ctx = make_context(mod.NAME, tuple(mod.NAMESPACES), scene, None, params, root)

@@ -79,8 +79,8 @@ command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version,m
 
 # ---- 1. what the machine lacks, from the wheel folder
 CHECK="import torch, torchvision, numpy, zarr, pycolmap, sklearn, cv2, open_clip, segment_anything, gsplat, pytest, \
-pipeline.cli, pipeline.synth, pipeline.train.stage1, pipeline.train.stage2, pipeline.query, pipeline.encoders.sam, \
-pipeline.encoders.clip"
+pipeline.cli, pipeline.synth, pipeline.train.stage1, pipeline.train.stage2, pipeline.query.scores, pipeline.preprocess.encoders.sam, \
+pipeline.preprocess.encoders.clip"
 if ! "$PY" -c "$CHECK" 2>/dev/null; then
   if [[ -n $WHEELS ]]; then
     mapfile -t NEED < <("$PY" - "$WHEELS" <<'EOF'

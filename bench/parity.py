@@ -332,10 +332,10 @@ def main(argv: list[str] | None = None) -> dict:
     prepare_root(root, params, args.scene, args.smoke, args.seed, None if args.schedule == "profile" else "paper")
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"].get("scripts", {})
 
-    from pipeline.cli import _configure_threads
-    from pipeline.params import ParamsFile, resolve_device
+    from pipeline.core.context import configure_threads
+    from pipeline.core.params import ParamsFile, resolve_device
 
-    _configure_threads()  # the stages' torch thread count (OPENGAFF_THREADS, default 1), so the record shows it
+    configure_threads()  # the stages' torch thread count (OPENGAFF_THREADS, default 1), so the record shows it
 
     pf = ParamsFile.load(root / "params.yaml")
     device = resolve_device(pf.base(pf.profile_of(args.scene)).device)  # what the stages will use

@@ -34,9 +34,9 @@ import numpy as np
 import torch
 
 from bench.common import Report, parser, setup, time_fn, wall
-from pipeline.encoders.base import LevelMasks, masks_to_boxes_xywh
-from pipeline.encoders.crops import mask_crops
-from pipeline.encoders.nms import langsplat_mask_nms
+from pipeline.preprocess.encoders.base import LevelMasks, masks_to_boxes_xywh
+from pipeline.preprocess.encoders.crops import mask_crops
+from pipeline.preprocess.encoders.nms import langsplat_mask_nms
 
 N_LEVELS = 4
 TARGET_IMAGE, TARGET_NMS = "<= 5 s", "<= 50 ms"
@@ -95,7 +95,7 @@ def bench_sam(rep: Report, dev: torch.device, image: np.ndarray, smoke: bool) ->
     from segment_anything import build_sam_vit_h
     from segment_anything.utils.amg import batch_iterator, generate_crop_boxes
 
-    from pipeline.encoders.sam import SamSegmenter, SamSettings
+    from pipeline.preprocess.encoders.sam import SamSegmenter, SamSettings
 
     st = SamSettings(points_per_side=4) if smoke else SamSettings()
     torch.manual_seed(0)
@@ -131,7 +131,7 @@ def bench_post(rep: Report, dev: torch.device, masks: np.ndarray) -> float:
     (`default` reuses their clean-ups through the segmenter's cache), LangSplat's mask NMS per level -> seconds."""
     from segment_anything.utils.amg import mask_to_rle_pytorch
 
-    from pipeline.encoders.sam import SamSegmenter, SamSettings
+    from pipeline.preprocess.encoders.sam import SamSegmenter, SamSettings
 
     st = SamSettings()
     seg = SamSegmenter(st, sam=tiny_sam(), device=dev)  # _postprocess never calls the model
@@ -152,7 +152,7 @@ def bench_post(rep: Report, dev: torch.device, masks: np.ndarray) -> float:
 
 
 def bench_embed(rep: Report, dev: torch.device, image: np.ndarray, masks: np.ndarray, smoke: bool) -> float:
-    from pipeline.encoders.clip import OpenClipEncoder
+    from pipeline.preprocess.encoders.clip import OpenClipEncoder
 
     torch.manual_seed(0)
     enc = OpenClipEncoder(tiny_clip_name() if smoke else "ViT-B-16", pretrained=None, device=dev, batch_size=256)

@@ -27,14 +27,30 @@ if __package__ in (None, ""):
 import numpy as np
 import torch
 
-from bench.common import (Report, lerf_cameras_np, parser, peak_memory, profile_fn, profile_table, random_gaussians,
-                          setup, time_fn, wall)
+from bench.common import (
+    Report,
+    lerf_cameras_np,
+    parser,
+    peak_memory,
+    profile_fn,
+    profile_table,
+    random_gaussians,
+    setup,
+    time_fn,
+    wall,
+)
 from pipeline.models.attention import CodebookAttention
 from pipeline.models.field import GaussianFeatureField
-from pipeline.query import (Selection3DConfig, gaussian_relevancy, knn_indices, language_features, relevancy_maps,
-                            render_selection_mask, select_gaussians)
-from pipeline.train.stage1 import gaussian_ld_features, render_ld
-from pipeline.train.stage1_eval import render_features
+from pipeline.query.scores import (
+    Selection3DConfig,
+    gaussian_relevancy,
+    knn_indices,
+    language_features,
+    relevancy_maps,
+    render_selection_mask,
+    select_gaussians,
+)
+from pipeline.render.scene import gaussian_ld_features, render_features, render_ld
 from pipeline.train.stage2 import Stage2Config, Stage2Data, Stage2Level, train_stage2
 
 D, D_LD, N_CODES, LEVELS = 512, 16, 64, ("s", "m", "l")

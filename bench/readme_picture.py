@@ -16,10 +16,10 @@ if __package__ in (None, ""):
 import numpy as np
 
 from bench.common import ROOT
-from pipeline.schemas import QUERY
-from pipeline.scoring import MetricsConfig, score_pairs
-from pipeline.store import open_store
-from pipeline.viz import eval_panel, save_png
+from pipeline.core.schemas import QUERY
+from pipeline.core.store import open_store
+from pipeline.core.viz import eval_panel, save_png
+from pipeline.metrics.report import MetricsConfig, score_pairs
 
 
 def main(argv: list[str] | None = None) -> Path:

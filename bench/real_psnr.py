@@ -29,9 +29,9 @@ import numpy as np
 import torch
 
 from bench.common import Report, parser, setup, sync
-from pipeline.losses import photometric_loss
 from pipeline.models.gaussians import GAUSSIAN_KEYS
-from pipeline.scene import ImportConfig, import_lerf_scene
+from pipeline.scene.lerf import ImportConfig, import_lerf_scene
+from pipeline.train.losses import photometric_loss
 from pipeline.train.stage1 import Stage1Config, Stage1Data, Stage1Trainer
 from pipeline.train.stage1_eval import evaluate_views
 

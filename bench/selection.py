@@ -3,7 +3,7 @@
 For every scene given (trained: stage1.zarr, stage2.zarr and the scene's label/ and oracle/ under the repo's data/),
 every eval (frame, category) pair is answered by each rule of a small grid -- the "gap" rule (Gaussians within
 `gap` of the query's best one) and VALA's min-max rule, each on raw and on kNN-smoothed relevancy -- with the same
-candidates, no-match threshold, render and scoring as the query stage (pipeline.evaluation.SceneQuerier), and by
+candidates, no-match threshold, render and scoring as the query stage (pipeline.query.answer.SceneQuerier), and by
 the perfect per-Gaussian oracle labels (the ceiling). Prints one row per (scene, rule): mIoU, share of the ceiling,
 Acc@0.25; writes <out>/selection.json. Uses no GPU (CPU renders are fine at demo sizes).
 
@@ -23,16 +23,16 @@ import numpy as np
 import torch
 
 from bench.common import ROOT, Report, parser, setup
-from pipeline.ceiling import category_ids
-from pipeline.embedding import EmbedConfig, make_text_encoder
-from pipeline.evaluation import QueryConfig, SceneQuerier, match_frames, oracle_ceiling
+from pipeline.core.params import ParamsFile
+from pipeline.core.schemas import VIEWS
+from pipeline.core.store import open_store
 from pipeline.metrics.lerf3d import iou_3d
-from pipeline.params import ParamsFile
-from pipeline.query import gaussian_relevancy, select_gaussians
-from pipeline.scene import scale_K
-from pipeline.schemas import VIEWS
-from pipeline.store import open_store
-from pipeline.trained import load_decoders, load_stage1
+from pipeline.models.trained import load_decoders, load_stage1
+from pipeline.preprocess.embedding import EmbedConfig, make_text_encoder
+from pipeline.query.answer import QueryConfig, SceneQuerier, match_frames, oracle_ceiling
+from pipeline.query.ceiling import category_ids
+from pipeline.query.scores import gaussian_relevancy, select_gaussians
+from pipeline.scene.lerf import scale_K
 
 RULES: dict[str, dict] = {
     **{f"gap {g} raw": {"rule": "gap", "gap": g, "smooth_k": 0} for g in (0.1, 0.15, 0.2, 0.25)},

@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 from bench.common import Report, lerf_cameras_np, parser, peak_memory, profile_fn, profile_table, setup, time_fn
-from pipeline.losses import photometric_loss
 from pipeline.models.gaussians import GAUSSIAN_KEYS
+from pipeline.train.losses import photometric_loss
 from pipeline.train.stage1 import Stage1Config, Stage1Data, Stage1Trainer
 
 TARGET_OVERHEAD, TARGET_FULL, TARGET_PEAK = "<= 1.2x", "<= 6 min (360 s)", "<= 8 GB"

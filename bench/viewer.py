@@ -1,5 +1,5 @@
 """`opengaff view`'s time-to-frame: what the server does per camera pose (viser camera -> w2c/K, the frame of a
-display mode through pipeline/viewer.py's ViewerCore, the JPEG viser sends), and the query update a new text costs.
+display mode through pipeline/query/viewer.py's ViewerCore, the JPEG viser sends), and the query update a new text costs.
 
 - `--scene NAME` (default demo): the trained scene as `view` loads it, a 1000x600 canvas (the CPU renders at most
   320 px on the long side, as the page says; CUDA the canvas size), poses orbiting the first eval view.
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from bench.common import ROOT, Report, lerf_cameras_np, parser, random_gaussians, setup, time_fn
-from pipeline.viewer import MODES, ViewerCore, ViserCamera, render_size, view_to_camera
+from pipeline.query.viewer import MODES, ViewerCore, ViserCamera, render_size, view_to_camera
 
 CANVAS = (1000, 600)
 
@@ -44,10 +44,10 @@ def _orbit(cam: ViserCamera, n: int) -> list[ViserCamera]:
 
 
 def trained_scene(name: str, dev: torch.device):
-    from pipeline.cli import make_context
-    from pipeline.embedding import EmbedConfig
-    from pipeline.evaluation import QueryConfig
-    from pipeline.viewer import load_scene
+    from pipeline.core.context import make_context
+    from pipeline.preprocess.embedding import EmbedConfig
+    from pipeline.query.answer import QueryConfig
+    from pipeline.query.viewer import load_scene
     from stages import view as mod
 
     ctx = make_context(mod.NAME, mod.NAMESPACES, name, None, ROOT / "params.yaml", ROOT)
@@ -57,12 +57,12 @@ def trained_scene(name: str, dev: torch.device):
 
 
 def synthetic_scene(n: int, W: int, H: int, seed: int, dev: torch.device):
-    from pipeline.encoders.oracle import OracleText
-    from pipeline.evaluation import QueryConfig, SceneQuerier
     from pipeline.models.attention import CodebookAttention
     from pipeline.models.field import GaussianFeatureField
-    from pipeline.query import Selection3DConfig
-    from pipeline.trained import Stage1Model
+    from pipeline.models.trained import Stage1Model
+    from pipeline.preprocess.encoders.oracle import OracleText
+    from pipeline.query.answer import QueryConfig, SceneQuerier
+    from pipeline.query.scores import Selection3DConfig
 
     torch.manual_seed(seed)
     K, w2c = lerf_cameras_np(8, W, H, seed)

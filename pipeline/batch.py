@@ -22,7 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.errors import InputError, OpenGaffError, ParamError
+from pipeline.core.errors import InputError, OpenGaffError, ParamError
 
 TAIL_LINES = 25  # lines of a failed scene's log shown in the report
 _RAN = re.compile(r"^Running stage '([^']+)'")
@@ -269,7 +269,7 @@ def remote_config(root: Path, name: str | None) -> tuple[str, dict]:
 def scene_gpus(root: Path, scenes: list[str] | None, gpus_per_scene: float, cluster_gpus: float) -> dict[str, float]:
     """scene -> num_gpus for its task: `gpus_per_scene` when its profile's base.device is CUDA (or `auto` on a
     cluster that has GPUs), else 0. Unknown scene names are a parameter error."""
-    from pipeline.params import ParamsFile
+    from pipeline.core.params import ParamsFile
 
     pf = ParamsFile.load(root / "params.yaml")
     known = pf.scenes()

@@ -10,17 +10,13 @@ from __future__ import annotations
 import importlib
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Callable, TypeVar
+from typing import Annotated, Any
 
 import typer
 
-from pipeline.errors import OpenGaffError
-from pipeline.params import BaseParams, ParamsFile, check_scene_name, resolve_device
-from pipeline.paths import ScenePaths
-
-T = TypeVar("T")
+from pipeline.core.context import make_context
+from pipeline.core.errors import OpenGaffError
 
 # command -> (stage module, one-line help), in graph order. Stage modules are imported only when their command
 # runs, so `opengaff --help` and every command start without loading torch, SAM or OpenCLIP they don't use.
@@ -40,36 +36,6 @@ STAGES: dict[str, tuple[str, str]] = {
 STAGE_MODULES = tuple(m for m, _ in STAGES.values())
 
 
-@dataclass(frozen=True)
-class StageContext:
-    """What a stage is given: where things are, and the parameters it may read (and nothing else)."""
-
-    name: str
-    paths: ScenePaths
-    params: ParamsFile
-    profile: str
-    base: BaseParams
-    namespaces: tuple[str, ...]
-
-    def get(self, namespace: str, cls: type[T]) -> T:
-        if namespace.endswith(".<scene>"):  # a per-scene entry, e.g. synth.<scene>
-            ns = namespace[: -len(".<scene>")]
-            return self.params.scene_entry(ns, self.paths.scene, cls)
-        if namespace not in self.namespaces:  # a stage reading a key dvc.yaml does not declare is a bug
-            raise RuntimeError(f"stage {self.name} reads undeclared namespace {namespace}")
-        return self.params.get(namespace, self.profile, cls)
-
-    @property
-    def device(self):
-        return resolve_device(self.base.device)
-
-    def resolved(self, **configs: Any) -> dict:
-        """The resolved parameters recorded in the stage's output store."""
-        from pipeline.params import to_dict
-
-        return {"base": to_dict(self.base), **{k: to_dict(v) for k, v in configs.items()}}
-
-
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="OpenGaFF: open-vocabulary Gaussian Feature Field pipeline (one command per stage).")
 
@@ -77,30 +43,6 @@ SceneArg = Annotated[str, typer.Argument(help="Scene name (a folder under data/s
 ProfileOpt = Annotated[str | None, typer.Option("--profile", help="Settings profile (default: the scene's entry in params.yaml scenes:)")]
 ParamsOpt = Annotated[Path, typer.Option("--params", help="Parameters file")]
 RootOpt = Annotated[Path, typer.Option("--root", help="Project root holding data/")]
-
-
-def _configure_threads() -> None:
-    """One torch thread by default (OPENGAFF_THREADS overrides): the CPU rasterizer's small ops lose more to
-    thread hand-offs than they gain (stage-1 test: 6.8 s on 1 thread vs 198 s on 2 under load), and a fixed count
-    keeps CPU results bit-identical from run to run."""
-    n = os.environ.get("OPENGAFF_THREADS", "1")
-    if n.isdigit() and int(n) > 0:
-        import torch
-
-        torch.set_num_threads(int(n))
-
-
-def make_context(name: str, namespaces: tuple[str, ...], scene: str, profile: str | None, params: Path,
-                 root: Path) -> StageContext:
-    check_scene_name(scene, "scene argument")  # before any path is built from it (also with --profile)
-    _configure_threads()
-    pf = ParamsFile.load(params)
-    prof = profile or pf.profile_of(scene)
-    base = pf.base(prof)
-    for ns in namespaces:  # reject unknown keys / wrong types of every namespace before any work starts
-        if not ns.endswith(".<scene>"):
-            pf.section(ns, prof)
-    return StageContext(name, ScenePaths(root.resolve(), scene), pf, prof, base, namespaces)
 
 
 def _register(name: str, modname: str, help_text: str) -> None:

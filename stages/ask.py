@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.cli import StageContext
-from pipeline.embedding import EmbedConfig, make_text_encoder
-from pipeline.errors import InputError
-from pipeline.evaluation import QueryConfig, SceneQuerier
-from pipeline.labels import sanitize_category
+from pipeline.core.context import StageContext
+from pipeline.core.errors import InputError
+from pipeline.core.schemas import VIEWS
+from pipeline.core.store import open_store
 from pipeline.metrics.lerf2d import predict_mask
-from pipeline.models.ply import write_selected_gaussians
-from pipeline.schemas import VIEWS
-from pipeline.store import open_store
-from pipeline.trained import load_decoders, load_stage1
+from pipeline.models.trained import load_decoders, load_stage1
+from pipeline.preprocess.embedding import EmbedConfig, make_text_encoder
+from pipeline.query.answer import QueryConfig, SceneQuerier
+from pipeline.scene.labels import sanitize_category
+from pipeline.scene.ply import write_selected_gaussians
 
 NAME = "ask"
 NAMESPACES = ("query", "embed")
@@ -25,7 +25,7 @@ NAMESPACES = ("query", "embed")
 
 def ask(ctx: StageContext, text: str, view: str | None, out: Path | None) -> None:
     """Answer one free-text query (the CLI's `opengaff ask`)."""
-    from pipeline.viz import heatmap_overlay, mask_overlay, save_png
+    from pipeline.core.viz import heatmap_overlay, mask_overlay, save_png
 
     scene = ctx.paths.scene
     cfg, embed = ctx.get("query", QueryConfig), ctx.get("embed", EmbedConfig)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import json
 import os
 
-from pipeline.cli import StageContext
-from pipeline.embedding import EmbedConfig
-from pipeline.errors import InputError
-from pipeline.preflight import preflight
-from pipeline.progress import log
-from pipeline.scene import ImportConfig
-from pipeline.segmentation import SegmentConfig
+from pipeline.core.context import StageContext
+from pipeline.core.errors import InputError
+from pipeline.core.progress import log
+from pipeline.preprocess.embedding import EmbedConfig
+from pipeline.preprocess.segmentation import SegmentConfig
+from pipeline.scene.lerf import ImportConfig
+from pipeline.scene.preflight import preflight
 
 NAME = "check"
 NAMESPACES = ("import", "segment", "embed")

@@ -7,13 +7,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.atomic import atomic_open
-from pipeline.cli import StageContext
-from pipeline.codebook import build_codebook
-from pipeline.errors import ParamError
-from pipeline.progress import log
-from pipeline.schemas import CODEBOOK, FEATURES
-from pipeline.store import open_store, write_store
+from pipeline.core.atomic import atomic_open
+from pipeline.core.context import StageContext
+from pipeline.core.errors import ParamError
+from pipeline.core.progress import log
+from pipeline.core.schemas import CODEBOOK, FEATURES
+from pipeline.core.store import open_store, write_store
+from pipeline.preprocess.codebook import build_codebook
 
 NAME = "codebook"
 NAMESPACES = ("codebook",)

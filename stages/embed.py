@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from pipeline.cli import StageContext
-from pipeline.embedding import EmbedConfig, embed_views, embedder_inputs, make_mask_embedder
-from pipeline.progress import log
-from pipeline.resume import ItemCheckpoints, files_digest
-from pipeline.schemas import FEATURES, MASKS, VIEWS
-from pipeline.store import open_store, write_store
+from pipeline.core.context import StageContext
+from pipeline.core.progress import log
+from pipeline.core.resume import ItemCheckpoints, files_digest
+from pipeline.core.schemas import FEATURES, MASKS, VIEWS
+from pipeline.core.store import open_store, write_store
+from pipeline.preprocess.embedding import EmbedConfig, embed_views, embedder_inputs, make_mask_embedder
 
 NAME = "embed"
 NAMESPACES = ("embed",)

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from pipeline.cli import StageContext
-from pipeline.errors import InputError
-from pipeline.progress import log
-from pipeline.scene import ImportConfig, Views, detect_kind, import_lerf_scene
-from pipeline.schemas import VIEWS
-from pipeline.store import StoreWriter
+from pipeline.core.context import StageContext
+from pipeline.core.errors import InputError
+from pipeline.core.progress import log
+from pipeline.core.schemas import VIEWS
+from pipeline.core.store import StoreWriter
+from pipeline.scene.lerf import ImportConfig, Views, detect_kind, import_lerf_scene
 
 NAME = "import"
 NAMESPACES = ("import",)
@@ -36,7 +36,7 @@ def run(ctx: StageContext) -> None:
                          f"{ctx.params.path.name} scenes:)")
     kind = cfg.kind if cfg.kind != "auto" else detect_kind(scene_dir)
     if kind == "scannet":
-        from pipeline.scannet import import_scannet_scene
+        from pipeline.scene.scannet import import_scannet_scene
 
         views = import_scannet_scene(scene_dir, cfg)
     else:

@@ -4,13 +4,21 @@ from __future__ import annotations
 
 import json
 
-from pipeline.atomic import atomic_dir, write_text
-from pipeline.cli import StageContext
-from pipeline.progress import log
-from pipeline.schemas import QUERY
-from pipeline.scoring import (MetricsConfig, score_absent, score_pairs, score_points, summary, write_pair_csv,
-                              write_pictures, write_point_plys)
-from pipeline.store import open_store
+from pipeline.core.atomic import atomic_dir, write_text
+from pipeline.core.context import StageContext
+from pipeline.core.progress import log
+from pipeline.core.schemas import QUERY
+from pipeline.core.store import open_store
+from pipeline.metrics.report import (
+    MetricsConfig,
+    score_absent,
+    score_pairs,
+    score_points,
+    summary,
+    write_pair_csv,
+    write_pictures,
+    write_point_plys,
+)
 
 NAME = "metrics"
 NAMESPACES = ("metrics",)

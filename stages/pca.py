@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.cli import StageContext
-from pipeline.errors import ParamError
-from pipeline.pca import fit_pca
-from pipeline.progress import log
-from pipeline.schemas import FEATURES, PCA
-from pipeline.store import open_store, write_store
+from pipeline.core.context import StageContext
+from pipeline.core.errors import ParamError
+from pipeline.core.progress import log
+from pipeline.core.schemas import FEATURES, PCA
+from pipeline.core.store import open_store, write_store
+from pipeline.preprocess.pca import fit_pca
 
 NAME = "pca"
 NAMESPACES = ("pca",)

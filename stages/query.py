@@ -5,16 +5,24 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.cli import StageContext
-from pipeline.embedding import EmbedConfig, make_text_encoder
-from pipeline.evaluation import (QueryConfig, SceneQuerier, absent_in_scene, answer_frames, ask_absent,
-                                 classify_points, match_frames, oracle_ceiling)
+from pipeline.core.context import StageContext
+from pipeline.core.progress import log
+from pipeline.core.schemas import QUERY, STAGE1, VIEWS
+from pipeline.core.store import StoreWriter, open_store
 from pipeline.metrics.classes import scannet_classes, scene_classes
-from pipeline.progress import log
-from pipeline.scene import read_objects
-from pipeline.schemas import QUERY, STAGE1, VIEWS
-from pipeline.store import StoreWriter, open_store
-from pipeline.trained import load_decoders, load_stage1
+from pipeline.models.trained import load_decoders, load_stage1
+from pipeline.preprocess.embedding import EmbedConfig, make_text_encoder
+from pipeline.query.answer import (
+    QueryConfig,
+    SceneQuerier,
+    absent_in_scene,
+    answer_frames,
+    ask_absent,
+    classify_points,
+    match_frames,
+    oracle_ceiling,
+)
+from pipeline.scene.lerf import read_objects
 
 NAME = "query"
 NAMESPACES = ("query", "embed")

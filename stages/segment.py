@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from pipeline.cli import StageContext
-from pipeline.progress import log
-from pipeline.resume import ItemCheckpoints, files_digest
-from pipeline.schemas import MASKS, VIEWS
-from pipeline.segmentation import SegmentConfig, make_segmenter, segment_views, segmenter_inputs
-from pipeline.store import StoreWriter, open_store
+from pipeline.core.context import StageContext
+from pipeline.core.progress import log
+from pipeline.core.resume import ItemCheckpoints, files_digest
+from pipeline.core.schemas import MASKS, VIEWS
+from pipeline.core.store import StoreWriter, open_store
+from pipeline.preprocess.segmentation import SegmentConfig, make_segmenter, segment_views, segmenter_inputs
 
 NAME = "segment"
 NAMESPACES = ("segment",)

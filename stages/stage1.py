@@ -10,15 +10,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.atomic import atomic_open, atomic_path, write_text
-from pipeline.cli import StageContext
-from pipeline.errors import InputError
-from pipeline.models.ply import write_gaussian_ply
-from pipeline.progress import log
-from pipeline.schemas import MASKS, PCA, STAGE1, VIEWS
-from pipeline.store import StoreWriter, open_store
-from pipeline.supervision import check_same_scene, row_index
+from pipeline.core.atomic import atomic_open, atomic_path, write_text
+from pipeline.core.context import StageContext
+from pipeline.core.errors import InputError
+from pipeline.core.progress import log
+from pipeline.core.schemas import MASKS, PCA, STAGE1, VIEWS
+from pipeline.core.store import StoreWriter, open_store
+from pipeline.scene.ply import write_gaussian_ply
 from pipeline.train.stage1 import Stage1Config, Stage1Data, train_stage1
+from pipeline.train.supervision import check_same_scene, row_index
 
 NAME = "stage1"
 NAMESPACES = ("stage1",)

@@ -8,14 +8,14 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from pipeline.atomic import atomic_open
-from pipeline.cli import StageContext
-from pipeline.progress import log
-from pipeline.schemas import CODEBOOK, FEATURES, MASKS, STAGE2, VIEWS
-from pipeline.store import StoreWriter, open_store
-from pipeline.supervision import check_same_scene, row_index
+from pipeline.core.atomic import atomic_open
+from pipeline.core.context import StageContext
+from pipeline.core.progress import log
+from pipeline.core.schemas import CODEBOOK, FEATURES, MASKS, STAGE2, VIEWS
+from pipeline.core.store import StoreWriter, open_store
+from pipeline.models.trained import decoder_states_to_arrays, load_stage1
 from pipeline.train.stage2 import Stage2Config, Stage2Data, build_pools, train_stage2
-from pipeline.trained import decoder_states_to_arrays, load_stage1
+from pipeline.train.supervision import check_same_scene, row_index
 
 NAME = "stage2"
 NAMESPACES = ("stage2",)

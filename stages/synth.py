@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from pipeline.cli import StageContext
-from pipeline.progress import log
+from pipeline.core.context import StageContext
+from pipeline.core.progress import log
 from pipeline.synth import SynthConfig, write_scene
 
 NAME = "synth"

@@ -1,11 +1,11 @@
-"""`opengaff view SCENE`: the trained scene in the browser (viser), queried with free text. Logic: pipeline/viewer.py."""
+"""`opengaff view SCENE`: the trained scene in the browser (viser), queried with free text. Logic: pipeline/query/viewer.py."""
 
 from __future__ import annotations
 
-from pipeline.cli import StageContext
-from pipeline.embedding import EmbedConfig
-from pipeline.evaluation import QueryConfig
-from pipeline.viewer import ViewError, check_port, load_scene, serve
+from pipeline.core.context import StageContext
+from pipeline.preprocess.embedding import EmbedConfig
+from pipeline.query.answer import QueryConfig
+from pipeline.query.viewer import ViewError, check_port, load_scene, serve
 
 NAME = "view"
 NAMESPACES = ("query", "embed")

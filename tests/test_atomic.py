@@ -1,4 +1,4 @@
-"""pipeline.atomic: an output is replaced whole or not at all; a failed write leaves no temporary and says why."""
+"""pipeline.core.atomic: an output is replaced whole or not at all; a failed write leaves no temporary and says why."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-from pipeline.atomic import atomic_dir, atomic_open, write_text
-from pipeline.errors import OutputError, StoreError
-from pipeline.store import Field, Schema, open_store, write_store
+from pipeline.core.atomic import atomic_dir, atomic_open, write_text
+from pipeline.core.errors import OutputError, StoreError
+from pipeline.core.store import Field, Schema, open_store, write_store
 
 
 def test_failed_file_write_keeps_the_old_file_and_no_temporary(tmp_path):

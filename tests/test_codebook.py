@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from sklearn.metrics import silhouette_score
 
-from pipeline.codebook import build_codebook, spherical_kmeans
-from pipeline.errors import InputError, ParamError
+from pipeline.core.errors import InputError, ParamError
+from pipeline.preprocess.codebook import build_codebook, spherical_kmeans
 
 
 def _clusters(rng, n_clusters=7, per=60, dim=64, spread=0.25):

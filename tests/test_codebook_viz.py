@@ -1,4 +1,4 @@
-"""pipeline.codebook_viz: purity on constructed attention, the figure, and the driver pieces on a tiny model."""
+"""pipeline.metrics.codebook_viz: purity on constructed attention, the figure, and the driver pieces on a tiny model."""
 
 from __future__ import annotations
 
@@ -6,9 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.codebook_viz import (codebook_figure, object_mass, object_mass_reference, purity_from_mass,
-                                   purity_over_views, purity_table, top_entries, view_attention)
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
+from pipeline.metrics.codebook_viz import (
+    codebook_figure,
+    object_mass,
+    object_mass_reference,
+    purity_from_mass,
+    purity_over_views,
+    purity_table,
+    top_entries,
+    view_attention,
+)
 from pipeline.models.attention import CodebookAttention, MLPDecoder
 
 

@@ -127,11 +127,11 @@ def test_attention_commutes_with_rasterization(demo):
     Tolerance: mean cosine >= 0.9 over pixels with alpha > 0.5 (attention is softmax, not linear; it commutes
     exactly only where one Gaussian dominates a pixel or the attention is one-hot).
     """
-    from pipeline.query import commutation_check
-    from pipeline.schemas import VIEWS
-    from pipeline.store import open_store
-    from pipeline.trained import load_decoders, load_stage1
-    from pipeline.train.stage1 import gaussian_ld_features
+    from pipeline.core.schemas import VIEWS
+    from pipeline.core.store import open_store
+    from pipeline.models.trained import load_decoders, load_stage1
+    from pipeline.query.scores import commutation_check
+    from pipeline.render.scene import gaussian_ld_features
 
     art = demo / "data" / "artifacts" / "demo"
     views = open_store(art / "views.zarr", VIEWS)

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import maskpack
-from pipeline.embedding import view_levels
-from pipeline.encoders.base import LevelMasks
-from pipeline.encoders.oracle import OracleImage
-from pipeline.errors import InputError
-from pipeline.resume import ItemCheckpoints
-from pipeline.schemas import FEATURES, MASKS
-from pipeline.store import open_store, write_store
+from pipeline.core.errors import InputError
+from pipeline.core.resume import ItemCheckpoints
+from pipeline.core.schemas import FEATURES, MASKS
+from pipeline.core.store import open_store, write_store
+from pipeline.preprocess import maskpack
+from pipeline.preprocess.embedding import view_levels
+from pipeline.preprocess.encoders.base import LevelMasks
+from pipeline.preprocess.encoders.oracle import OracleImage
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -81,7 +81,7 @@ def test_view_levels_equals_whole_field_reads(tmp_path, with_object):
 
 
 def test_oracle_without_object_field_names_store_and_field(tmp_path):
-    from pipeline.embedding import embed_views
+    from pipeline.preprocess.embedding import embed_views
 
     store = _random_masks_store(tmp_path / "masks.zarr", with_object=False)
     oracle = OracleImage({1: "mug"})
@@ -97,7 +97,7 @@ def _hash_tree(path: Path) -> dict[str, str]:
 def test_oracle_embed_stage_bytes_equal_the_per_level_path(tmp_path, monkeypatch):
     """The real stage on a small synthetic scene (demo profile: oracle backends, noise 0.3): features.zarr from
     the object-id path and from the per-level embed_masks path are byte-identical."""
-    from pipeline.cli import make_context
+    from pipeline.core.context import make_context
     from pipeline.synth import SynthConfig, write_lerf_scene
     from stages import embed, import_scene, segment
 

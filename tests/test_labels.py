@@ -1,4 +1,4 @@
-"""pipeline.labels: LERF-OVS label parsing, LangSplat-identical rasterisation, errors, warnings, safe names."""
+"""pipeline.scene.labels: LERF-OVS label parsing, LangSplat-identical rasterisation, errors, warnings, safe names."""
 
 from __future__ import annotations
 
@@ -9,9 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.labels import (load_frame_labels, load_label_dir, parse_frame_labels, rasterize_polygon,
-                             sanitize_category)
+from pipeline.core.errors import InputError
+from pipeline.scene.labels import (
+    load_frame_labels,
+    load_label_dir,
+    parse_frame_labels,
+    rasterize_polygon,
+    sanitize_category,
+)
 
 SRC = "label/frame_00002.json"
 

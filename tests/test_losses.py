@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.losses import (l1_loss, ld_loss, ld_loss_terms, photometric_loss, psnr, ssim, ssim_map,
-                             ssim_metric)
+from pipeline.train.losses import l1_loss, ld_loss, ld_loss_terms, photometric_loss, psnr, ssim, ssim_map, ssim_metric
 
 
 def ssim_reference(x: np.ndarray, y: np.ndarray, padding: str) -> float:

@@ -1,6 +1,6 @@
 import numpy as np
 
-from pipeline.maskpack import pack, span, unpack
+from pipeline.preprocess.maskpack import pack, span, unpack
 
 
 def test_roundtrip_random_and_empty():

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.errors import ParamError
-from pipeline.params import ParamsFile, from_dict
+from pipeline.core.errors import ParamError
+from pipeline.core.params import ParamsFile, from_dict
 
 
 @dataclass(frozen=True)
@@ -70,8 +70,10 @@ def test_profiles_override(tmp_path):
 
 def test_repo_params_yaml_is_valid():
     """Every stage namespace of the real params.yaml validates for every scene's profile."""
-    from pipeline.cli import STAGE_MODULES, make_context
     import importlib
+
+    from pipeline.cli import STAGE_MODULES
+    from pipeline.core.context import make_context
 
     root = Path(__file__).resolve().parents[1]
     pf = ParamsFile.load(root / "params.yaml")
@@ -100,7 +102,7 @@ def test_non_finite_floats_are_refused():
 
 @pytest.mark.parametrize("name", ["../../escape", "a/b", ".hidden", "", "..", "sc\udcffene", "a\\b"])
 def test_scene_names_must_be_identifiers(name):
-    from pipeline.params import check_scene_name
+    from pipeline.core.params import check_scene_name
 
     with pytest.raises(ParamError, match="not an identifier"):
         check_scene_name(name, "scenes")

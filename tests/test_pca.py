@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError, ParamError
-from pipeline.pca import fit_pca, pca_inverse_transform, pca_transform
+from pipeline.core.errors import InputError, ParamError
+from pipeline.preprocess.pca import fit_pca, pca_inverse_transform, pca_transform
 
 
 def _low_rank(rng, r=400, dim=64, rank=10):

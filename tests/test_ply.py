@@ -1,4 +1,4 @@
-"""pipeline.ply, the one PLY reader: a mesh reads the same from ascii, little and big endian; faces are triangles;
+"""pipeline.scene.ply, the one PLY reader: a mesh reads the same from ascii, little and big endian; faces are triangles;
 errors name the file and the element."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.ply import read_ply_mesh, read_ply_vertices
+from pipeline.core.errors import InputError
+from pipeline.scene.ply import read_ply_mesh, read_ply_vertices
 from pipeline.synth.io import write_ply
 
 HEAD = ("ply\nformat {}\nelement vertex 3\nproperty float x\nproperty uchar red\nelement face {}\n"

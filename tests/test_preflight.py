@@ -11,11 +11,11 @@ import yaml
 from PIL import Image
 
 from pipeline.cli import main
-from pipeline.embedding import EmbedConfig
-from pipeline.encoders.sam import SamSettings
-from pipeline.preflight import preflight
-from pipeline.scene import ImportConfig
-from pipeline.segmentation import SegmentConfig
+from pipeline.preprocess.embedding import EmbedConfig
+from pipeline.preprocess.encoders.sam import SamSettings
+from pipeline.preprocess.segmentation import SegmentConfig
+from pipeline.scene.lerf import ImportConfig
+from pipeline.scene.preflight import preflight
 from tests.test_scene_import import make_scene
 from tests.test_undistort import make_distorted_scene
 

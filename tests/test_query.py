@@ -6,14 +6,23 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.models.attention import CodebookAttention, MLPDecoder, random_codebook
-from pipeline.query import (Selection3DConfig, classify_gaussians, commutation_check, gaussian_relevancy, knn_indices,
-                            language_features, relevancy_from_scores, relevancy_maps, render_selection_mask,
-                            select_gaussians, smooth_knn, text_scores)
-from pipeline.relevance import relevancy, relevancy_reference
-
-
+from pipeline.query.relevancy import relevancy, relevancy_reference
+from pipeline.query.scores import (
+    Selection3DConfig,
+    classify_gaussians,
+    commutation_check,
+    gaussian_relevancy,
+    knn_indices,
+    language_features,
+    relevancy_from_scores,
+    relevancy_maps,
+    render_selection_mask,
+    select_gaussians,
+    smooth_knn,
+    text_scores,
+)
 
 
 def _module(seed: int, d: int = 8, D: int = 32, n_codes: int = 10) -> CodebookAttention:

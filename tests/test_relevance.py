@@ -1,4 +1,4 @@
-"""pipeline.relevance: the fast relevancy equals the LERF formula written out."""
+"""pipeline.query.relevancy: the fast relevancy equals the LERF formula written out."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from pipeline.relevance import NEGATIVES, relevancy, relevancy_reference
+from pipeline.query.relevancy import NEGATIVES, relevancy, relevancy_reference
 
 
 def _unit(*shape: int, seed: int) -> torch.Tensor:

@@ -1,6 +1,6 @@
 import numpy as np
 
-from pipeline.resume import ItemCheckpoints
+from pipeline.core.resume import ItemCheckpoints
 
 
 def test_resume_and_key_change(tmp_path):

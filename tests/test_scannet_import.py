@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.errors import InputError
-from pipeline.scannet import import_scannet_scene, read_ply_vertices, select_frames
-from pipeline.scene import ImportConfig
+from pipeline.core.errors import InputError
+from pipeline.scene.lerf import ImportConfig
+from pipeline.scene.scannet import import_scannet_scene, read_ply_vertices, select_frames
 from pipeline.synth import SynthCamera, SynthConfig, build_scene, render_view, write_scannet_scene
 from pipeline.synth.io import read_ply, write_ply
 
@@ -277,7 +277,7 @@ def test_ply_reader_ascii_and_big_endian_match_binary(tmp_path: Path) -> None:
 
 def test_import_stage_writes_views(room: Path, tmp_path: Path) -> None:
     """The `import` stage on a ScanNet-layout scene named like a params.yaml scene."""
-    from pipeline.cli import make_context
+    from pipeline.core.context import make_context
     from stages import import_scene
 
     root = tmp_path / "root"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.errors import InputError
-from pipeline.scene import ImportConfig, import_lerf_scene
+from pipeline.core.errors import InputError
+from pipeline.scene.lerf import ImportConfig, import_lerf_scene
 
 
 def _rot(rng):

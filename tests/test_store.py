@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import StoreError
-from pipeline.store import STR, Field, Schema, StoreWriter, open_store, write_store
+from pipeline.core.errors import StoreError
+from pipeline.core.store import STR, Field, Schema, StoreWriter, open_store, write_store
 
 S = Schema("toy", 1, (
     Field("img", "uint8", ("V", "H", "W", 3)),

@@ -1,4 +1,4 @@
-"""pipeline.study: queue commands and the report from a canned `dvc exp show --json` (DVC 3.67 format)."""
+"""pipeline.metrics.study: queue commands and the report from a canned `dvc exp show --json` (DVC 3.67 format)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import numpy as np
 from PIL import Image
 
-from pipeline.study import VARIANTS, main, markdown_table, queue_commands, rows_from_exp_show, write_report
+from pipeline.metrics.study import VARIANTS, main, markdown_table, queue_commands, rows_from_exp_show, write_report
 
 
 def _data(rev: str, ts: str | None, m2: float | None, m3: float | None, stage1: dict | None = None) -> dict:

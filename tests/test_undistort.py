@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.errors import InputError
-from pipeline.scene import ImportConfig, import_lerf_scene
+from pipeline.core.errors import InputError
+from pipeline.scene.lerf import ImportConfig, import_lerf_scene
 
 W, H, F, K1 = 96, 72, 70.0, -0.18  # barrel distortion: the undistorted image is cropped
 
@@ -112,8 +112,8 @@ def test_import_command_undistorts_into_the_artifacts(tmp_path, capsys):
     import yaml
 
     from pipeline.cli import main
-    from pipeline.schemas import VIEWS
-    from pipeline.store import open_store
+    from pipeline.core.schemas import VIEWS
+    from pipeline.core.store import open_store
 
     root = tmp_path / "proj"
     make_distorted_scene(root / "data" / "scenes" / "mine", n=3)

@@ -1,4 +1,4 @@
-"""`opengaff view`'s logic without a browser (pipeline/viewer.py) on the trained demo scene: the camera conversion,
+"""`opengaff view`'s logic without a browser (pipeline/query/viewer.py) on the trained demo scene: the camera conversion,
 each display mode against the library's renders and `ask`'s files, the query state, stale-pose dropping and the
 one-line errors."""
 
@@ -14,11 +14,19 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.cli import main, make_context
-from pipeline.embedding import EmbedConfig
-from pipeline.evaluation import QueryConfig
-from pipeline.viewer import (LatestSlot, ViserCamera, camera_to_view, load_scene, render_size, start_pose,
-                             view_to_camera)
+from pipeline.cli import main
+from pipeline.core.context import make_context
+from pipeline.preprocess.embedding import EmbedConfig
+from pipeline.query.answer import QueryConfig
+from pipeline.query.viewer import (
+    LatestSlot,
+    ViserCamera,
+    camera_to_view,
+    load_scene,
+    render_size,
+    start_pose,
+    view_to_camera,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -125,7 +133,7 @@ def test_absent_word_is_no_match_everywhere(scene, tmp_path):
     w2c, K, W, H = _start(scene)
     assert np.array_equal(core.frame("Selected Gaussians", w2c, K, W, H), core.frame("RGB", w2c, K, W, H))
     assert core.export_ply(tmp_path / "e.ply") == 0
-    from pipeline.models.ply import read_gaussian_ply
+    from pipeline.scene.ply import read_gaussian_ply
 
     assert len(read_gaussian_ply(tmp_path / "e.ply")["means"]) == 0
 

@@ -111,10 +111,10 @@ def server():
 @pytest.fixture(scope="module")
 def library():
     """The library's own renders of the viewer's start camera at the size the page renders (CPU)."""
-    from pipeline.cli import make_context
-    from pipeline.embedding import EmbedConfig
-    from pipeline.evaluation import QueryConfig
-    from pipeline.viewer import camera_to_view, load_scene, render_size, view_to_camera
+    from pipeline.core.context import make_context
+    from pipeline.preprocess.embedding import EmbedConfig
+    from pipeline.query.answer import QueryConfig
+    from pipeline.query.viewer import camera_to_view, load_scene, render_size, view_to_camera
     from stages import view as mod
 
     ctx = make_context(mod.NAME, mod.NAMESPACES, "demo", None, ROOT / "params.yaml", ROOT)

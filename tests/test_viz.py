@@ -1,4 +1,4 @@
-"""pipeline.viz: panels and overlays have the promised shapes/colours and are written as real PNGs."""
+"""pipeline.core.viz: panels and overlays have the promised shapes/colours and are written as real PNGs."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline import viz
+from pipeline.core import viz
 
 
 def _rgb(h: int = 24, w: int = 32) -> np.ndarray:

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import InputError
-from pipeline.labels import CategoryGT, FrameLabels
+from pipeline.core.errors import InputError
+from pipeline.scene.labels import CategoryGT, FrameLabels
 
 Protocol2D = Literal["langsplat", "langsplatv2"]
 PROTOCOLS: tuple[str, ...] = ("langsplat", "langsplatv2")
@@ -201,7 +201,7 @@ def evaluate_query_2d(relevancy_levels: np.ndarray | torch.Tensor, gt: CategoryG
                       matched: bool = True) -> Query2DResult:
     """Score one query: relevancy_levels float32 [L, H, W] (raw LERF relevancy per level) against its GT.
 
-    matched=False: the query's no-match rule fired (pipeline.query), so the answer is an empty mask and no
+    matched=False: the query's no-match rule fired (pipeline.query.scores), so the answer is an empty mask and no
     localization point: IoU 0 and a miss (the peers' protocol always answers; ours may say "nothing")."""
     _check_protocol(protocol)
     rel = _as_f32(relevancy_levels)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.core.errors import InputError
 
 ALPHA_THRESH = 0.7   # OpenGaussian: silhouette of the selected Gaussians > 0.7
 PNG_THRESH = 10      # both masks are read back as 0..255 images and binarised at > 10

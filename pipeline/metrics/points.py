@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.core.errors import InputError
 
 OPACITY_THRESH = 0.1  # Gaussians with sigmoid(opacity) < 0.1 are ignored
 

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from sklearn.neighbors import NearestNeighbors
 
-from pipeline.errors import InputError
-from pipeline.progress import log
+from pipeline.core.errors import InputError
+from pipeline.core.progress import log
 
 SH_C0 = 0.28209479177387814
 GAUSSIAN_KEYS = ("means", "quats", "scales", "opacities", "sh0", "shN", "sem_opacities")

@@ -18,7 +18,7 @@ from typing import Literal
 
 from torch import Tensor
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.render.inputs import check_inputs, per_camera_colors
 from pipeline.render.projection import project_gaussians
 

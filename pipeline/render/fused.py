@@ -45,7 +45,7 @@ import triton.language as tl  # noqa: E402
 from torch import Tensor  # noqa: E402
 from torch.autograd.function import once_differentiable  # noqa: E402
 
-from pipeline.errors import ParamError  # noqa: E402
+from pipeline.core.errors import ParamError  # noqa: E402
 
 INTERPRET = os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 TILE_SIZE = 16

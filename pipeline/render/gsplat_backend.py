@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 
 
 def rasterize_gsplat(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 
 KINDS = ("lerf", "scannet")
 # objects preset -> the kind it belongs to (presets live in pipeline/synth/scenes.py)
@@ -150,8 +150,8 @@ def _range(name: str, v: object, lo: float, hi: float) -> None:
 def config_record(cfg: SynthConfig) -> dict:
     """The config as scene.json records it (JSON types; OMIT_IF_DEFAULT fields left out at their defaults), so a
     reader can tell whether a scene on disk was made with `cfg` by comparing this with scene.json's "config"."""
-    from dataclasses import asdict
     import json
+    from dataclasses import asdict
 
     conf = json.loads(json.dumps(asdict(cfg)))
     for name in OMIT_IF_DEFAULT:

@@ -1,5 +1,5 @@
 """Byte-deterministic writers (PNG without an encoder choice, Pillow JPEG with fixed settings, JSON, binary PLY); the
-atomic output dir is pipeline.atomic's."""
+atomic output dir is pipeline.core.atomic's."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from pipeline.atomic import atomic_dir  # noqa: F401  (re-exported: the one atomic-output helper, pipeline.atomic)
-from pipeline.ply import read_ply_mesh as read_ply  # noqa: F401  (re-exported: reads back what write_ply writes)
+from pipeline.core.atomic import atomic_dir  # noqa: F401  (re-exported: the one atomic-output helper, pipeline.core.atomic)
+from pipeline.scene.ply import read_ply_mesh as read_ply  # noqa: F401  (re-exported: reads back what write_ply writes)
+
 
 def _chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from pipeline.errors import ParamError
-from pipeline.progress import log, track
+from pipeline.core.errors import ParamError
+from pipeline.core.progress import log, track
 from pipeline.synth.config import SynthConfig, config_record
 from pipeline.synth.geometry import SceneGeometry
 from pipeline.synth.io import atomic_dir, write_jpg, write_json, write_png

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import ParamError
-from pipeline.progress import log, track
+from pipeline.core.errors import ParamError
+from pipeline.core.progress import log, track
 from pipeline.synth.config import SynthConfig
 from pipeline.synth.geometry import Primitive, SceneGeometry, rowmul
 from pipeline.synth.io import atomic_dir, write_jpg, write_json, write_ply, write_png

@@ -15,7 +15,7 @@ from functools import partial
 
 import numpy as np
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.synth.geometry import Material, Primitive, SceneGeometry, rot_zyx
 
 WOOD = Material((0.62, 0.43, 0.26), "wood", scale=0.045, amp=0.12)

@@ -14,22 +14,20 @@ from pathlib import Path
 
 import torch
 
-from pipeline.atomic import save_torch_atomic
+from pipeline.core.atomic import save_torch_atomic
+from pipeline.core.progress import Progress, log
 from pipeline.models.gaussians import gaussians_to_numpy
-from pipeline.progress import Progress, log
 from pipeline.train.stage1_config import Stage1Config, Stage1Data, Stage1Result, run_key_hash
-from pipeline.train.stage1_eval import (evaluate_views, gaussian_ld_features, load_stage1_model, render_ld,
-                                        render_rgb)
+from pipeline.train.stage1_eval import evaluate_views
 from pipeline.train.stage1_trainer import Stage1Trainer, StepStats
 
-__all__ = ["Stage1Config", "Stage1Data", "Stage1Result", "Stage1Trainer", "train_stage1", "render_ld",
-           "render_rgb", "gaussian_ld_features", "load_stage1_model", "CKPT_NAME"]
+__all__ = ["Stage1Config", "Stage1Data", "Stage1Result", "Stage1Trainer", "train_stage1", "CKPT_NAME"]
 
 CKPT_NAME = "stage1_ckpt.pt"
 
 
 def _save_checkpoint(path: Path, payload: dict) -> None:
-    """A crash-safe checkpoint (pipeline.atomic: temp sibling, then rename); a full disk is one error naming it."""
+    """A crash-safe checkpoint (pipeline.core.atomic: temp sibling, then rename); a full disk is one error naming it."""
     save_torch_atomic(payload, path, "stage-1 checkpoint")
 
 

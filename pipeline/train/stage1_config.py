@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.errors import InputError, ParamError
+from pipeline.core.errors import InputError, ParamError
 
 KNOWN_LEVELS = ("default", "s", "m", "l")
 # Settings that change neither the trained arrays nor the trajectory: excluded from the resume key.
@@ -67,7 +67,7 @@ class Stage1Config:
     field_contract: bool = True  # GaussianFeatureField: contract space outside the middle half (False: clamp to a box)
     # feature field and LD supervision
     lambda_ld: float = 0.01
-    lambda_sem_alpha: float = 0.01  # |alpha_s - mask coverage| (pipeline.losses.sem_alpha_loss); 0 = off
+    lambda_sem_alpha: float = 0.01  # |alpha_s - mask coverage| (pipeline.train.losses.sem_alpha_loss); 0 = off
     pe_freqs: int = 10
     field_width: int = 128
     field_layers: int = 3
@@ -86,7 +86,7 @@ class Stage1Config:
     joint_render: Literal["two_pass", "fused"] = "two_pass"
     # ablation switches (paper §4); the defaults are the full method
     # "contrastive" (w/o LD supervision): supervised-contrastive loss over SAM mask ids on the rendered LD map
-    # instead of L_LD against the PCA codes (pipeline.losses.mask_contrastive_loss), weighted by lambda_ld
+    # instead of L_LD against the PCA codes (pipeline.train.losses.mask_contrastive_loss), weighted by lambda_ld
     ld_supervision: Literal["ld", "contrastive"] = "ld"
     contrastive_temperature: float = 0.1
     contrastive_pixels: int = 4096  # pixels sampled per step (uniformly, with replacement; unmasked ones dropped)

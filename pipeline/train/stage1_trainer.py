@@ -35,12 +35,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.errors import TrainingError
-from pipeline.losses import ld_loss_terms, mask_contrastive_loss, photometric_loss, psnr, sem_alpha_loss
+from pipeline.core.errors import TrainingError
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.models.gaussians import init_gaussians, initial_points, param_keys, scene_scale_from_cameras
+from pipeline.render.scene import render_joint, render_ld, render_rgb
+from pipeline.train.losses import ld_loss_terms, mask_contrastive_loss, photometric_loss, psnr, sem_alpha_loss
 from pipeline.train.stage1_config import Stage1Config, Stage1Data
-from pipeline.train.stage1_eval import render_joint, render_ld, render_rgb
 from pipeline.train.stage1_strategy import make_strategy, strategy_state_from_tensors, strategy_state_to_tensors
 
 LOSS_TERMS = ("l_pho", "l_ld")

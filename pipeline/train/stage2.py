@@ -32,13 +32,19 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pipeline.atomic import save_torch_atomic
-from pipeline.errors import InputError, ParamError, TrainingError
-from pipeline.models.attention import (CodebookAttention, Decoder, DecoderState, MLPDecoder, attention_entropy,
-                                       random_codebook)
+from pipeline.core.atomic import save_torch_atomic
+from pipeline.core.errors import InputError, ParamError, TrainingError
+from pipeline.core.progress import Progress, log
+from pipeline.models.attention import (
+    CodebookAttention,
+    Decoder,
+    DecoderState,
+    MLPDecoder,
+    attention_entropy,
+    random_codebook,
+)
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
-from pipeline.progress import Progress, log
-from pipeline.train.stage1_eval import gaussian_ld_features, render_ld, render_ld_levels
+from pipeline.render.scene import gaussian_ld_features, render_ld, render_ld_levels
 
 CKPT_VERSION = 1
 

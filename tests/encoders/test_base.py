@@ -4,7 +4,7 @@ import numpy as np
 import torch
 from segment_anything.utils.amg import batched_mask_to_box, box_xyxy_to_xywh
 
-from pipeline.encoders.base import LevelMasks, masks_to_boxes_xywh, segmap, segmap_reference
+from pipeline.preprocess.encoders.base import LevelMasks, masks_to_boxes_xywh, segmap, segmap_reference
 
 
 def _random_level(rng: np.random.Generator, n: int, h: int = 20, w: int = 30) -> LevelMasks:

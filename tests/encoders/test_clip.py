@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.encoders.base import LevelMasks, masks_to_boxes_xywh
-from pipeline.encoders.clip import OpenClipEncoder, resolve_pretrained
-from pipeline.errors import InputError, ParamError
+from pipeline.core.errors import InputError, ParamError
+from pipeline.preprocess.encoders.base import LevelMasks, masks_to_boxes_xywh
+from pipeline.preprocess.encoders.clip import OpenClipEncoder, resolve_pretrained
 
 TINY = "opengaff-tiny-clip"
 DIM = 32

@@ -3,8 +3,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pipeline.encoders.base import masks_to_boxes_xywh
-from pipeline.encoders.crops import CLIP_MEAN, CLIP_STD, mask_crop, mask_crop_reference, mask_crops, normalize_crops
+from pipeline.preprocess.encoders.base import masks_to_boxes_xywh
+from pipeline.preprocess.encoders.crops import (
+    CLIP_MEAN,
+    CLIP_STD,
+    mask_crop,
+    mask_crop_reference,
+    mask_crops,
+    normalize_crops,
+)
 
 
 def _image(h: int = 12, w: int = 16) -> np.ndarray:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.encoders.nms import langsplat_mask_nms, langsplat_mask_nms_reference, mask_intersections
+from pipeline.preprocess.encoders.nms import langsplat_mask_nms, langsplat_mask_nms_reference, mask_intersections
 
 
 def _masks(rng: np.random.Generator, n: int, h: int = 24, w: int = 32) -> np.ndarray:

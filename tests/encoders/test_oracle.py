@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.encoders.base import LEVELS, segmap
-from pipeline.encoders.oracle import OracleImage, OracleSegmenter, OracleText, load_objects, words
-from pipeline.errors import InputError
-from pipeline.relevance import NEGATIVES, relevancy
+from pipeline.core.errors import InputError
+from pipeline.preprocess.encoders.base import LEVELS, segmap
+from pipeline.preprocess.encoders.oracle import OracleImage, OracleSegmenter, OracleText, load_objects, words
+from pipeline.query.relevancy import NEGATIVES, relevancy
 
 
 def _scene(tmp_path):
@@ -115,7 +115,7 @@ def test_text_values_are_fixed_for_a_seed():
     np.testing.assert_allclose(OracleText(16, 3).encode_text(["Blue mug!"])[0, :3], [-0.15728484, -0.52232921,
                                                                                    -0.10467332], atol=1e-7)
     assert not np.allclose(OracleText(512, seed=1).encode_text(["red apple"]), t.encode_text(["red apple"]))
-    code = ("from pipeline.encoders.oracle import OracleText; import numpy as np; "
+    code = ("from pipeline.preprocess.encoders.oracle import OracleText; import numpy as np; "
             "print(OracleText(512, 0).encode_text(['red apple'])[0, :4].tolist())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={"PYTHONHASHSEED": "123", "PATH": "/usr/bin:/bin"}, cwd=str(__import__("pathlib").Path(

@@ -10,9 +10,9 @@ import torch
 from segment_anything import SamAutomaticMaskGenerator
 from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer
 
-from pipeline.encoders.base import LEVELS, segmap
-from pipeline.encoders.sam import SamSegmenter, SamSettings, langsplat_resize, langsplat_size, load_sam
-from pipeline.errors import InputError, ParamError
+from pipeline.core.errors import InputError, ParamError
+from pipeline.preprocess.encoders.base import LEVELS, segmap
+from pipeline.preprocess.encoders.sam import SamSegmenter, SamSettings, langsplat_resize, langsplat_size, load_sam
 
 H, W = 48, 64
 
@@ -192,7 +192,7 @@ def test_langsplat_resize_rule():
 def test_mask_box_equals_segment_anything_batched_mask_to_box():
     from segment_anything.utils.amg import batched_mask_to_box
 
-    from pipeline.encoders.sam import mask_box
+    from pipeline.preprocess.encoders.sam import mask_box
 
     rng = np.random.default_rng(5)
     masks = [rng.random((37, 53)) < p for p in (0.0, 0.001, 0.01, 0.5, 1.0)]

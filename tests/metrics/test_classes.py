@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
+from pipeline.core.errors import InputError
 from pipeline.metrics.classes import NYU40, ClassList, remap_labels, scannet_classes, scene_classes
 
 

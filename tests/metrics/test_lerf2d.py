@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import InputError
-from pipeline.labels import CategoryGT, FrameLabels
+from pipeline.core.errors import InputError
 from pipeline.metrics import lerf2d as L
-
+from pipeline.scene.labels import CategoryGT, FrameLabels
 
 # ---------------------------------------------------------------------------------------------- filters
 
@@ -339,8 +338,8 @@ def test_shape_mismatch_and_bad_protocol():
 
 def test_unmatched_query_scores_an_empty_answer():
     """matched=False (the no-match rule fired): empty mask, IoU 0, no localization hit, whatever the map says."""
-    from pipeline.labels import CategoryGT
     from pipeline.metrics.lerf2d import evaluate_query_2d
+    from pipeline.scene.labels import CategoryGT
 
     r = np.full((2, 80, 90), 0.3, np.float32)
     r[:, 20:60, 25:65] = 0.9

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.metrics.lerf3d import (alpha_to_mask, evaluate_query_3d, iou_3d, jpeg_roundtrip, summarize)
+from pipeline.core.errors import InputError
+from pipeline.metrics.lerf3d import alpha_to_mask, evaluate_query_3d, iou_3d, jpeg_roundtrip, summarize
 
 
 def _mask(h: int, w: int, pixels: list[tuple[int, int]]) -> np.ndarray:

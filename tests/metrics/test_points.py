@@ -5,9 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.metrics.points import (average, ignore_points, low_opacity, point_metrics, point_metrics_reference,
-                                     predict_by_cosine)
+from pipeline.core.errors import InputError
+from pipeline.metrics.points import (
+    average,
+    ignore_points,
+    low_opacity,
+    point_metrics,
+    point_metrics_reference,
+    predict_by_cosine,
+)
 
 
 def test_hand_computed_and_absent_classes_ignored():

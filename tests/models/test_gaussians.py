@@ -4,10 +4,19 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import InputError
-from pipeline.models.gaussians import (GAUSSIAN_KEYS, camera_centres, gaussians_from_numpy, gaussians_to_numpy,
-                                       init_gaussians, initial_points, knn_mean_dist, random_points_in_frusta,
-                                       scene_scale_from_cameras, sh_dc_to_rgb)
+from pipeline.core.errors import InputError
+from pipeline.models.gaussians import (
+    GAUSSIAN_KEYS,
+    camera_centres,
+    gaussians_from_numpy,
+    gaussians_to_numpy,
+    init_gaussians,
+    initial_points,
+    knn_mean_dist,
+    random_points_in_frusta,
+    scene_scale_from_cameras,
+    sh_dc_to_rgb,
+)
 
 
 def knn_reference(xyz: np.ndarray, k: int = 3, chunk: int = 64) -> np.ndarray:

@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.models.ply import read_gaussian_ply, read_ply, write_gaussian_ply, write_point_ply
+from pipeline.core.errors import InputError
+from pipeline.scene.ply import read_gaussian_ply, read_ply, write_gaussian_ply, write_point_ply
 
 
 def _header(path) -> list[str]:

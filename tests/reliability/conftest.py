@@ -218,7 +218,7 @@ SPEC is KIND:N (N-th occurrence, 1-based):
   stage2_ckpt:N    after the N-th stage-2 checkpoint file is saved
   store_write:N    after the N-th field is written into the temporary store (a torn temporary store)
   commit:N         at the start of the N-th StoreWriter.commit (all fields written, nothing renamed)
-  store_replace:N  after the N-th os.replace inside pipeline.store (1: old store moved aside, 2: new in place)
+  store_replace:N  after the N-th os.replace inside pipeline.core.store (1: old store moved aside, 2: new in place)
   stall_write:N    not a kill: after the N-th field write, create ./.stalled and wait for ./.go (120 s at most)
   picture:N        after the N-th PNG picture is saved (metrics)
   enospc:N         not a kill: the N-th file opened for writing whose name holds "stage1_ckpt.pt" is created,
@@ -251,16 +251,16 @@ def after(obj, name):
 
 
 if kind == "item_save":
-    from pipeline import resume
+    from pipeline.core import resume
     after(resume.ItemCheckpoints, "save")
 elif kind == "stage2_ckpt":
     from pipeline.train import stage2
     after(stage2, "_save_atomic")
 elif kind == "store_write":
-    from pipeline import store
+    from pipeline.core import store
     after(store.StoreWriter, "write")
 elif kind == "commit":
-    from pipeline import store
+    from pipeline.core import store
     orig_commit = store.StoreWriter.commit
 
     def commit(self):
@@ -269,7 +269,7 @@ elif kind == "commit":
 
     store.StoreWriter.commit = commit
 elif kind == "store_replace":
-    from pipeline import store
+    from pipeline.core import store
     real_os = store.os
     proxy = types.ModuleType("os")
     proxy.__dict__.update(real_os.__dict__)
@@ -281,7 +281,7 @@ elif kind == "store_replace":
     proxy.replace = replace
     store.os = proxy
 elif kind == "stall_write":
-    from pipeline import store
+    from pipeline.core import store
     orig_write = store.StoreWriter.write
 
     def write(self, name, data):
@@ -295,7 +295,7 @@ elif kind == "stall_write":
 
     store.StoreWriter.write = write
 elif kind == "picture":
-    from pipeline import viz
+    from pipeline.core import viz
     after(viz, "save_png")
 elif kind == "enospc":
     import builtins

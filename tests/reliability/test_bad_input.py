@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.reliability.conftest import (SCENE, cli, hash_tree, leftovers, ok, snapshot, tiny_doc, write_params)
+from tests.reliability.conftest import SCENE, cli, hash_tree, leftovers, ok, snapshot, tiny_doc, write_params
 
 BAD = "bad"  # the scene name of the import cases (a copy of the reference's synthetic scene)
 LABEL = f"data/scenes/{SCENE}/label/frame_00002.json"
@@ -30,7 +30,7 @@ LABEL = f"data/scenes/{SCENE}/label/frame_00002.json"
 class Case:
     id: str
     stage: str
-    rc: int  # 1: bad input data, 2: bad parameters (pipeline/errors.py)
+    rc: int  # 1: bad input data, 2: bad parameters (pipeline/core/errors.py)
     needles: tuple[str, ...]  # what the one stderr line must name (file, field)
     setup: Callable[[Path], None]
     trained: bool = False  # True: a clone of the reference root (query-stage cases); else only the scene
@@ -224,8 +224,8 @@ def test_16bit_rgb_image_is_rejected_or_read_exactly(reference, tmp_path):
     """A 48-bit RGB PNG: either a one-line error, or imported as exactly its high bytes (never garbled)."""
     import cv2
 
-    from pipeline.schemas import VIEWS
-    from pipeline.store import open_store
+    from pipeline.core.schemas import VIEWS
+    from pipeline.core.store import open_store
 
     root = tmp_path / "root"
     doc = tiny_doc()

@@ -18,11 +18,24 @@ import subprocess
 import pytest
 import torch
 
-from pipeline.errors import StoreError
-from pipeline.schemas import MASKS, VIEWS
-from pipeline.store import open_store
-from tests.reliability.conftest import (BIN, SCENE, assert_same, cli, env, hash_tree, leftovers, ok, output_of,
-                                        sigkill, snapshot, start, wait_for)
+from pipeline.core.errors import StoreError
+from pipeline.core.schemas import MASKS, VIEWS
+from pipeline.core.store import open_store
+from tests.reliability.conftest import (
+    BIN,
+    SCENE,
+    assert_same,
+    cli,
+    env,
+    hash_tree,
+    leftovers,
+    ok,
+    output_of,
+    sigkill,
+    snapshot,
+    start,
+    wait_for,
+)
 
 KILLED = -9
 

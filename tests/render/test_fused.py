@@ -12,7 +12,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.render import rasterize
 from pipeline.render.fused import INTERPRET, FusedComposite, tile_lists
 from pipeline.render.projection import project_gaussians
@@ -228,7 +228,7 @@ def test_triton_imported_before_the_switch_is_refused_in_one_line() -> None:
 
     code = ("import torchvision, torch\n"
             "from pipeline.render.fused import _check_device\n"
-            "from pipeline.errors import ParamError\n"
+            "from pipeline.core.errors import ParamError\n"
             "try:\n    _check_device(torch.zeros(1))\nexcept ParamError as e:\n    print('refused:', e)\n")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)

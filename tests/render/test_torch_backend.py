@@ -5,13 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.render import rasterize, reference
+from pipeline.render.inputs import per_camera_colors
+from pipeline.render.projection import project_gaussians
 from pipeline.render.reference import rasterize_reference
 from pipeline.render.testing import random_scene
 from pipeline.render.torch_backend import rasterize_torch
-from pipeline.render.inputs import per_camera_colors
-from pipeline.render.projection import project_gaussians
 
 SCENES = {
     "rgb": dict(n=200),

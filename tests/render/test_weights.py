@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from pipeline.ceiling import labels_from_votes
+from pipeline.query.ceiling import labels_from_votes
 from pipeline.render import rasterize
 from pipeline.render.weights import blend_votes
 

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.evaluation import match_frames
+from pipeline.core.errors import InputError
+from pipeline.query.answer import match_frames
 
 
 def _label(path, name, objects, w=40, h=30):

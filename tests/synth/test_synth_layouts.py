@@ -10,13 +10,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import ParamError
-from pipeline.scene import ImportConfig, split
+from pipeline.core.errors import ParamError
+from pipeline.scene.lerf import ImportConfig, split
 from pipeline.synth import SynthConfig, build_scene, lerf_cameras, render_view, write_lerf_scene
 from pipeline.synth.config import PRESET_KIND
 from pipeline.synth.geometry import Primitive, intersect
-from pipeline.synth.scenes import (LAYOUT_GAP, LERF_PRESETS, TABLE_HALF, TABLE_MARGIN, object_radii,
-                                   random_placements, table_objects, table_poses)
+from pipeline.synth.scenes import (
+    LAYOUT_GAP,
+    LERF_PRESETS,
+    TABLE_HALF,
+    TABLE_MARGIN,
+    object_radii,
+    random_placements,
+    table_objects,
+    table_poses,
+)
 
 LAYOUTS = range(1, 21)
 STEP = 0.005  # footprint raster (metres)

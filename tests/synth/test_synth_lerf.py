@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 import pipeline.synth.lerf as lerf_mod
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.synth import SynthConfig, build_scene, lerf_cameras, render_view, write_lerf_scene, write_scene
 from pipeline.synth.labels import frame_objects, rasterize_objects
 from pipeline.synth.render import SynthCamera

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.synth import SynthConfig, build_scene, render_view, write_scannet_scene, write_scene
 from pipeline.synth.io import read_ply
 from pipeline.synth.render import SynthCamera

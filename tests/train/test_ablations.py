@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.losses import mask_contrastive_loss, mask_contrastive_loss_reference
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
+from pipeline.models.trained import load_stage1_model
 from pipeline.render import rasterize
-from pipeline.train.stage1 import Stage1Config, gaussian_ld_features, load_stage1_model, render_ld, train_stage1
-from pipeline.train.stage1_eval import render_features
+from pipeline.render.scene import gaussian_ld_features, render_features, render_ld
+from pipeline.train.losses import mask_contrastive_loss, mask_contrastive_loss_reference
+from pipeline.train.stage1 import Stage1Config, train_stage1
 from tests.train import one_thread  # noqa: F401 (fixture)
 from tests.train.test_stage1 import CPU, make_trainer, tiny_cfg, tiny_scene
 
@@ -56,7 +57,7 @@ def test_defaults_are_the_full_method_bitwise():
                                          ("semantic_opacity", 1), ("contrastive_temperature", 0.0),
                                          ("contrastive_pixels", 0), ("ld_features_lr", -1.0)])
 def test_switch_validation_names_the_field(field, value):
-    from pipeline.errors import ParamError
+    from pipeline.core.errors import ParamError
 
     with pytest.raises(ParamError, match=f"stage1.{field}"):
         Stage1Config(**{field: value}).validate()
@@ -64,9 +65,9 @@ def test_switch_validation_names_the_field(field, value):
 
 # ----- w/o Gaussian Feature Field ----------------------------------------------------------------------
 def test_per_gaussian_features_replace_the_field(tmp_path):
-    from pipeline.schemas import STAGE1
-    from pipeline.store import StoreWriter
-    from pipeline.trained import load_stage1
+    from pipeline.core.schemas import STAGE1
+    from pipeline.core.store import StoreWriter
+    from pipeline.models.trained import load_stage1
 
     data = tiny_scene()
     cfg = tiny_cfg(**CFG, feature_source="per_gaussian")
@@ -99,7 +100,7 @@ def test_per_gaussian_features_replace_the_field(tmp_path):
 
 
 def test_loader_rejects_both_feature_sources():
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     data = tiny_scene()
     res = train_stage1(data, tiny_cfg(iterations=5, feature_start=3, feature_source="per_gaussian"), CPU,

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import pipeline.train.stage1_trainer as trainer_mod
-from pipeline.errors import InputError, ParamError, TrainingError
+from pipeline.core.errors import InputError, ParamError, TrainingError
 from pipeline.models.gaussians import GAUSSIAN_KEYS
 from pipeline.train.stage1 import Stage1Config, Stage1Trainer, train_stage1
 from pipeline.train.stage1_strategy import make_strategy
@@ -177,8 +177,8 @@ def test_no_sparse_points_random_init_in_frusta(capsys):
 
 # ----- helpers for stage 2 ------------------------------------------------------------------------------
 def test_loader_and_render_helpers_are_consistent():
-    from pipeline.train.stage1 import gaussian_ld_features, load_stage1_model, render_ld
-    from pipeline.train.stage1_eval import render_features
+    from pipeline.models.trained import load_stage1_model
+    from pipeline.render.scene import gaussian_ld_features, render_features, render_ld
 
     data = tiny_scene()
     cfg = tiny_cfg(iterations=8, feature_start=2)

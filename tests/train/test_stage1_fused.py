@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.errors import ParamError
+from pipeline.core.errors import ParamError
 from pipeline.render.fused import INTERPRET
 from tests.train import make_scene, one_thread  # noqa: F401 (fixture)
 from tests.train.test_stage1 import make_trainer, tiny_cfg

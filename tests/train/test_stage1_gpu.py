@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import TrainingError
+from pipeline.core.errors import TrainingError
 from pipeline.train.stage1 import train_stage1
 from tests.train import make_scene
 from tests.train.test_stage1_synthetic import synth_cfg

@@ -6,11 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import InputError, ParamError, TrainingError
+from pipeline.core.errors import InputError, ParamError, TrainingError
 from pipeline.models.attention import random_codebook
 from pipeline.train.stage2 import PixelPoolBuilder, Stage2Config, Stage2Data, Stage2Level, train_stage2
-
-
 
 
 def _synthetic(seed: int = 0, n_codes: int = 8, D: int = 64, d: int = 16, V: int = 4, H: int = 24, W: int = 32,
@@ -239,7 +237,7 @@ def _check_pools(device: str, per_gaussian: bool, n: int) -> None:
     the masks only) and their fp16 LD values to one fp16 step (2^-10 relative): equal maps give equal pools, but a
     last-bit fp32 difference (cuBLAS picks GEMM kernels by shape: 16 vs 48 output rows, n_vis vs N inputs) may
     round to the neighbouring fp16 number, which no absolute 1e-5 can cover at |x| ~ 0.3."""
-    from pipeline.train.stage1_eval import gaussian_ld_features, render_ld, render_ld_levels
+    from pipeline.render.scene import gaussian_ld_features, render_ld, render_ld_levels
     from pipeline.train.stage2 import build_pools
 
     gauss, field, K, w2c, rows = _pool_scene(device, per_gaussian, n)
@@ -275,7 +273,8 @@ def test_pools_from_cached_codes_equal_per_level_render_ld_cuda(per_gaussian):
 def test_stage1_eval_ld_cosine_equals_per_level_render_ld():
     """evaluate_views renders each view's levels in one call from cached codes; its pooled LD cosines must be the
     ones render_ld per (view, level) gives (a level without masks in a view is skipped there)."""
-    from pipeline.train.stage1_eval import evaluate_views, render_ld
+    from pipeline.render.scene import render_ld
+    from pipeline.train.stage1_eval import evaluate_views
 
     gauss, field, K, w2c, rows = _pool_scene("cpu", False, 600)
     rows[1, 2] = -1  # view 1 has no mask at level l

@@ -10,7 +10,7 @@ import torch
 
 from pipeline.models.field import GaussianFeatureField
 from pipeline.render import footprint_mask, rasterize
-from pipeline.train.stage1_eval import render_ld
+from pipeline.render.scene import render_ld
 
 
 def _scene(n: int, device: str, seed: int = 0) -> tuple[dict, torch.Tensor, torch.Tensor]:
