@@ -7,6 +7,7 @@ stages:
       cmd: opengaff synth ${key}
       deps:
         - stages/synth.py
+        - pipeline/scene/axes.py
         - pipeline/scene/ply.py
         - pipeline/synth
       params:
@@ -52,6 +53,7 @@ stages:
         - stages/import_scene.py
         - pipeline/core/schemas.py
         - pipeline/core/store.py
+        - pipeline/scene/axes.py
         - pipeline/scene/lerf.py
         - pipeline/scene/ply.py
         - pipeline/scene/scannet.py
@@ -143,6 +145,7 @@ stages:
         - pipeline/core/schemas.py
         - pipeline/core/store.py
         - pipeline/preprocess/codebook.py
+        - pipeline/preprocess/pca.py
       params:
         - base
         - codebook

@@ -11,7 +11,7 @@ import importlib
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import typer
 
@@ -99,6 +99,43 @@ def batch(scenes: Annotated[str | None, typer.Option("--scenes", help="Comma-sep
         raise typer.Exit(1)
 
 
+study = typer.Typer(no_args_is_help=True, help="The paper's ablations as DVC experiments: queue them, then report.")
+app.add_typer(study, name="study")
+
+
+@study.command("queue")
+def study_queue(profile: Annotated[str, typer.Option("--profile", help="Settings profile the overrides apply to")] = "demo",
+                only: Annotated[list[str] | None, typer.Option("--only", help="Variant names, repeated or comma-separated (default: all)")] = None,
+                run: Annotated[bool, typer.Option("--run", help="Run the commands (queue the experiments)")] = False) -> None:
+    """Print (or --run) the `dvc exp run --queue` command of each ablation variant."""
+    from pipeline.metrics import study as mod  # not stage code: no params.yaml, no stage context
+
+    mod.queue(profile, only, run)
+
+
+@study.command("report")
+def study_report(scene: Annotated[str, typer.Option("--scene", help="Scene whose metrics the table shows")] = "demo",
+                 exp_show: Annotated[Path | None, typer.Option("--json", help="A saved `dvc exp show --json` (default: run it)")] = None,
+                 out: Annotated[Path, typer.Option("--out", help="Output folder")] = Path("data/study")) -> None:
+    """`dvc exp show --json` -> ablations.md + ablations.png (a table and a bar chart)."""
+    from pipeline.metrics import study as mod
+
+    mod.report(scene, exp_show, out)
+
+
+@app.command("codebook-viz")
+def codebook_viz(scene: Annotated[str, typer.Argument(help="Trained scene (reads data/artifacts/<scene>, data/scenes/<scene>/oracle)")],
+                 view: Annotated[str | None, typer.Option("--view", help="Image name or stem (default: the first eval view)")] = None,
+                 level: Annotated[str, typer.Option("--level", help="Trained level whose codebook is shown")] = "l",
+                 k: Annotated[int, typer.Option("--k", help="Top entries shown per object")] = 2,
+                 views: Annotated[Literal["eval", "all"], typer.Option("--views", help="Views the purity is computed over")] = "all",
+                 out: Annotated[Path | None, typer.Option("--out", help="Output folder (default data/artifacts/<scene>/codebook)")] = None) -> None:
+    """What the codebook entries attend to: per-entry heatmaps of one view and a purity table per entry."""
+    from pipeline.metrics import codebook_viz as mod  # torch: imported only when the command runs
+
+    mod.figures(scene, view, level, k, views, out)
+
+
 def _shown(text: Any) -> str:
     """Printable form of a path or name that may hold undecodable bytes (surrogate escapes)."""
     return os.fsdecode(text).encode("utf-8", "backslashreplace").decode() if text is not None else "?"
@@ -131,8 +168,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         rv = cmd.main(args=argv, prog_name="opengaff", standalone_mode=False)
     except click.exceptions.UsageError as e:
-        where = f" {e.ctx.command.name}" if e.ctx is not None and e.ctx.command is not None and e.ctx.command.name != "opengaff" else ""
-        print(f"opengaff{where}: error: {e.format_message().strip().splitlines()[0]}", file=sys.stderr)
+        where = e.ctx.command_path if e.ctx is not None else "opengaff"  # e.g. "opengaff study queue"
+        print(f"{where}: error: {e.format_message().strip().splitlines()[0]}", file=sys.stderr)
         sys.exit(2)
     except click.exceptions.ClickException as e:
         print(f"opengaff: error: {e.format_message().strip().splitlines()[0]}", file=sys.stderr)

@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.core.atomic import atomic_open
+from pipeline.core.atomic import write_csv
 from pipeline.core.context import StageContext
 from pipeline.core.errors import ParamError
 from pipeline.core.progress import log
 from pipeline.core.schemas import CODEBOOK, FEATURES
 from pipeline.core.store import open_store, write_store
-from pipeline.preprocess.codebook import build_codebook
+from pipeline.preprocess.codebook import build_codebook, check_search
 
 NAME = "codebook"
 NAMESPACES = ("codebook",)
@@ -28,13 +27,8 @@ class CodebookConfig:
     silhouette_sample: int = 10000
 
     def validate(self) -> None:
-        """The checks that need no data, before any work (build_codebook repeats them for library callers)."""
-        if self.k_min < 2:
-            raise ParamError(f"k_min: must be >= 2, got {self.k_min}")
-        if self.k_min > self.k_max:
-            raise ParamError(f"k_min: {self.k_min} is larger than k_max {self.k_max}")
-        if self.silhouette_sample < 2:
-            raise ParamError(f"silhouette_sample: must be >= 2, got {self.silhouette_sample}")
+        """Run when params.yaml is read (make_context), so a bad k range fails before features.zarr is opened."""
+        check_search(self.k_min, self.k_max, self.silhouette_sample, self.n_init)
 
 
 def run(ctx: StageContext) -> None:
@@ -50,9 +44,6 @@ def run(ctx: StageContext) -> None:
                  "centroids": res.centroids, "assignments": res.assignments.astype(np.int32)},
                 stage=NAME, params=ctx.resolved(codebook=cfg),
                 attrs={"scene": ctx.paths.scene, "n_codes": int(res.n_clusters)})
-    with atomic_open(ctx.paths.plot("codebook_silhouette.csv")) as f:
-        w = csv.writer(f)
-        w.writerow(["k", "silhouette"])
-        for k, s in zip(res.ks, res.silhouettes):
-            w.writerow([int(k), "" if not np.isfinite(s) else f"{float(s):.6f}"])
+    write_csv(ctx.paths.plot("codebook_silhouette.csv"), ["k", "silhouette"],
+              ([int(k), "" if not np.isfinite(s) else f"{float(s):.6f}"] for k, s in zip(res.ks, res.silhouettes)))
     log(f"[codebook] N_c = {res.n_clusters} (best silhouette over k in [{cfg.k_min}, {cfg.k_max}])")

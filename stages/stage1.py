@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import shutil
@@ -10,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.core.atomic import atomic_open, atomic_path, write_text
+from pipeline.core.atomic import atomic_path, write_csv, write_text
 from pipeline.core.context import StageContext
 from pipeline.core.errors import InputError
 from pipeline.core.progress import log
@@ -62,11 +61,8 @@ def run(ctx: StageContext) -> None:
     g = res.gaussians
     with atomic_path(ctx.paths.artifacts / "stage1.ply") as tmp:
         write_gaussian_ply(tmp, g["means"], g["quats"], g["scales"], g["opacities"], g["sh0"], g["shN"])
-    with atomic_open(ctx.paths.plot("stage1_curves.csv")) as f:
-        wr = csv.writer(f)
-        wr.writerow(CURVE_KEYS)
-        for c in res.curves:
-            wr.writerow(["" if _num(c.get(k)) is None else _num(c.get(k)) for k in CURVE_KEYS])
+    write_csv(ctx.paths.plot("stage1_curves.csv"), CURVE_KEYS,
+              ([_num(c.get(k)) for k in CURVE_KEYS] for c in res.curves))  # None (not logged, not finite): empty
     write_text(ctx.paths.metrics(NAME), json.dumps({k: _num(v) for k, v in sorted(res.metrics.items())}, indent=2) + "\n")
     shutil.rmtree(ctx.paths.checkpoints(NAME), ignore_errors=True)
     log(f"[stage1] {len(g['means'])} Gaussians; eval " + ", ".join(f"{k}={v:.4g}" for k, v in sorted(res.metrics.items())))

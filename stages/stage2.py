@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import csv
 from dataclasses import replace
 
 import numpy as np
 import torch
 
-from pipeline.core.atomic import atomic_open
+from pipeline.core.atomic import write_csv
 from pipeline.core.context import StageContext
 from pipeline.core.progress import log
 from pipeline.core.schemas import CODEBOOK, FEATURES, MASKS, STAGE2, VIEWS
@@ -45,19 +44,11 @@ def run(ctx: StageContext) -> None:
         w.write("usage", np.stack([r.usage for r in res.levels]).astype(np.int64))
         for k, a in sorted(arrays.items()):
             w.write(k, a)
-    with atomic_open(ctx.paths.plot("stage2_curves.csv")) as f:
-        wr = csv.writer(f)
-        wr.writerow(["level", "step", "loss", "l_lang", "l_entropy", "cos"])
-        for r in res.levels:
-            c = r.curves
-            for i in range(len(c.step)):
-                wr.writerow([r.level, int(c.step[i]), *(f"{float(x[i]):.6f}" for x in (c.loss, c.l_lang, c.l_entropy, c.cos))])
-    with atomic_open(ctx.paths.plot("stage2_codebook_usage.csv")) as f:
-        wr = csv.writer(f)
-        wr.writerow(["level", "entry", "count"])
-        for r in res.levels:
-            for j, n in enumerate(r.usage.tolist()):
-                wr.writerow([r.level, j, int(n)])
+    write_csv(ctx.paths.plot("stage2_curves.csv"), ["level", "step", "loss", "l_lang", "l_entropy", "cos"],
+              ([lvl, int(c.step[i]), *(f"{float(x[i]):.6f}" for x in (c.loss, c.l_lang, c.l_entropy, c.cos))]
+               for lvl, c in ((r.level, r.curves) for r in res.levels) for i in range(len(c.step))))
+    write_csv(ctx.paths.plot("stage2_codebook_usage.csv"), ["level", "entry", "count"],
+              ([r.level, j, int(n)] for r in res.levels for j, n in enumerate(r.usage.tolist())))
     import shutil
 
     shutil.rmtree(ctx.paths.checkpoints(NAME), ignore_errors=True)

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from sklearn.metrics import silhouette_score
@@ -62,3 +64,30 @@ def test_parameter_and_input_errors():
     x[2, 1] = np.nan
     with pytest.raises(InputError, match="1 of 10 rows"):
         build_codebook(x, 2, 3)
+
+
+class _Unreadable:
+    """Features that must not be read: np.asarray of them fails the test."""
+
+    def __array__(self, *args, **kwargs):
+        raise AssertionError("the features were read before the settings were checked")
+
+
+def test_settings_are_checked_before_the_features_are_read():
+    with pytest.raises(ParamError, match=r"^codebook.k_min: 5 is larger than k_max 3$"):
+        build_codebook(_Unreadable(), 5, 3)
+    with pytest.raises(ParamError, match=r"^codebook.n_init: must be >= 1, got 0$"):
+        build_codebook(_Unreadable(), 2, 3, n_init=0)
+
+
+def test_stage_rejects_a_bad_k_range_in_one_line_before_opening_features(tmp_path, opengaff):
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    doc = yaml.safe_load((root / "params.yaml").read_text())
+    doc["profiles"]["demo"]["codebook"] = {"k_min": 9, "k_max": 4}
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(doc))
+    # no data/ at all: opening features.zarr would be a StoreError (exit 1)
+    code, _, err = opengaff("codebook", "demo", "--params", tmp_path / "params.yaml", "--root", tmp_path)
+    assert code == 2 and err.splitlines() == ["opengaff: error: params.yaml: codebook.k_min: 9 is larger than k_max 4"]
+    assert not (tmp_path / "data").exists()

@@ -1,4 +1,5 @@
-"""pipeline.metrics.codebook_viz: purity on constructed attention, the figure, and the driver pieces on a tiny model."""
+"""pipeline.metrics.codebook_viz: purity on constructed attention, the figure, the driver pieces on a tiny model, and
+`opengaff codebook-viz` on stores written from that model."""
 
 from __future__ import annotations
 
@@ -69,7 +70,9 @@ def test_codebook_figure_has_a_row_per_visible_object():
         codebook_figure(rgb, attn, np.zeros_like(obj), {})
 
 
-def test_purity_over_views_on_a_tiny_model():
+def _tiny_model():
+    """30 Gaussians (raw parameters, as stored), a one-level field, a 5-entry codebook decoder, one camera and the
+    GT objects of two 16x12 views (left half object 1, right half object 2)."""
     from pipeline.models.field import GaussianFeatureField
 
     torch.manual_seed(0)
@@ -84,9 +87,67 @@ def test_purity_over_views_on_a_tiny_model():
     w2c[2, 3] = 3.0
     obj = np.zeros((2, 12, 16), np.int64)
     obj[:, :, :8], obj[:, :, 8:] = 1, 2
+    return g, field, dec, K, w2c, obj
+
+
+def test_purity_over_views_on_a_tiny_model():
+    g, field, dec, K, w2c, obj = _tiny_model()
     p, m = purity_over_views(g, field, dec, K[None].repeat(2, 1, 1), w2c[None].repeat(2, 1, 1), obj, 0, 2)
     assert m.shape == (3, 5) and m[1:].sum() == pytest.approx(2 * 12 * 16)
     assert np.all((p.purity >= 0.5 - 1e-9) & (p.purity <= 1.0 + 1e-9))  # two objects: purity in [1/2, 1]
     assert "mass-weighted mean" in purity_table(p, {1: "a", 2: "b"}, "l")
     with pytest.raises(ParamError, match="no codebook attention"):
         view_attention(g, field, MLPDecoder(4, 8, 16), K, w2c, 16, 12, 0)
+
+
+def _write_scene(root, g, field, dec, K, w2c, obj):
+    """data/artifacts/tiny/{views,stage1,stage2}.zarr and data/scenes/tiny/oracle/ of the tiny model."""
+    import json
+
+    from PIL import Image
+
+    from pipeline.core.schemas import STAGE1, STAGE2, VIEWS
+    from pipeline.core.store import write_store
+    from pipeline.models.attention import DecoderState
+    from pipeline.models.trained import decoder_states_to_arrays
+
+    art, oracle = root / "data" / "artifacts" / "tiny", root / "data" / "scenes" / "tiny" / "oracle"
+    V, H, W = obj.shape
+    rgb = np.random.default_rng(0).integers(0, 255, (V, H, W, 3), dtype=np.uint8)
+    write_store(art / "views.zarr", VIEWS, {
+        "names": ["a.png", "b.png"], "images": rgb, "K": K[None].repeat(V, 1, 1).numpy(),
+        "w2c": w2c[None].repeat(V, 1, 1).numpy(), "train": np.array([True, False]), "eval": np.array([False, True]),
+        "points_xyz": np.zeros((1, 3), np.float32), "points_rgb": np.zeros((1, 3), np.uint8)},
+        stage="import", params={}, attrs={"scene": "tiny", "kind": "lerf"})
+    write_store(art / "stage1.zarr", STAGE1,
+                {**{k: v.numpy() for k, v in g.items()}, **{f"field.{k}": v for k, v in field.state_arrays().items()}},
+                stage="stage1", params={}, attrs={"scene": "tiny", "levels": ["l"], "scene_scale": 1.0})
+    arrays, meta = decoder_states_to_arrays({"l": DecoderState.from_module(dec)})
+    write_store(art / "stage2.zarr", STAGE2, {"usage": np.zeros((1, 5), np.int64), **arrays},
+                stage="stage2", params={}, attrs={"scene": "tiny", "levels": ["l"], "decoders": meta})
+    (oracle / "masks").mkdir(parents=True)
+    for name, m in zip("ab", obj):
+        Image.fromarray(m.astype(np.uint8)).save(oracle / "masks" / f"{name}.png")
+    (oracle / "objects.json").write_text(json.dumps({"objects": [{"id": 1, "name": "apple"}, {"id": 2, "name": "mug"}]}))
+
+
+def test_codebook_viz_command_on_stores(tmp_path, monkeypatch, opengaff):
+    g, field, dec, K, w2c, obj = _tiny_model()
+    _write_scene(tmp_path, g, field, dec, K, w2c, obj)
+    monkeypatch.chdir(tmp_path)  # the command reads data/ of the working folder
+    code, out, err = opengaff("codebook-viz", "tiny", "--views", "all", "--k", "1", "--out", "viz")
+    assert code == 0, err
+    p, _ = purity_over_views(g, field, dec, K[None].repeat(2, 1, 1), w2c[None].repeat(2, 1, 1), obj, 0, 2)
+    assert (tmp_path / "viz" / "purity_l.md").read_text() == purity_table(p, {1: "apple", 2: "mug"}, "l")
+    assert out.strip() == f"wrote viz/codebook_b_l.png and viz/purity_l.md; mean purity {p.overall:.3f}"  # eval view
+    from PIL import Image
+
+    pic = np.asarray(Image.open(tmp_path / "viz" / "codebook_b_l.png"))
+    assert pic.shape[1] == 3 * 16  # object tile + one entry's (heatmap, RGB) per row
+    for args, needle in ((["--view", "c.png"], "--view: 'c.png' is not a view of tiny (e.g. a.png)"),
+                         (["--level", "s"], "--level: 's' is not a trained level (['l'])"),
+                         (["--k", "0"], "--k: must be >= 1, got 0")):
+        code, _, err = opengaff("codebook-viz", "tiny", *args)
+        assert code == 2 and err.splitlines() == [f"opengaff: error: {needle}"]
+    code, _, err = opengaff("codebook-viz", "tiny", "--views", "some")
+    assert code == 2 and err.startswith("opengaff codebook-viz: error: Invalid value for '--views'")

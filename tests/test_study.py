@@ -1,14 +1,16 @@
-"""pipeline.metrics.study: queue commands and the report from a canned `dvc exp show --json` (DVC 3.67 format)."""
+"""pipeline.metrics.study and `opengaff study`: queue commands and the report from a canned `dvc exp show --json`
+(DVC 3.67 format)."""
 
 from __future__ import annotations
 
 import json
 import math
+import shlex
 
 import numpy as np
 from PIL import Image
 
-from pipeline.metrics.study import VARIANTS, main, markdown_table, queue_commands, rows_from_exp_show, write_report
+from pipeline.metrics.study import VARIANTS, markdown_table, queue_commands, rows_from_exp_show, write_report
 
 
 def _data(rev: str, ts: str | None, m2: float | None, m3: float | None, stage1: dict | None = None) -> dict:
@@ -76,14 +78,39 @@ def test_markdown_table_says_who_beats_the_full_method():
     assert "at least as good as every ablation" in markdown_table(rows_from_exp_show(ok, "demo"), "demo")
 
 
-def test_report_writes_markdown_and_png(tmp_path):
+def test_report_writes_markdown_and_png(tmp_path, opengaff):
     md, png = write_report(SAMPLE, "demo", tmp_path / "study")
     assert md.read_text().startswith("# Ablations on `demo`") and "ablations.png" in md.read_text()
     img = np.asarray(Image.open(png))
     assert img.ndim == 3 and img.shape[0] > img.shape[1] / 2  # two charts stacked
-    # and the command-line entry with a saved JSON
+    # and the command with a saved JSON
     js = tmp_path / "show.json"
     js.write_text(json.dumps(SAMPLE))
-    assert main(["report", "--scene", "demo", "--json", str(js), "--out", str(tmp_path / "cli")]) == 0
-    assert (tmp_path / "cli" / "ablations.md").read_text() == md.read_text()
-    assert main(["queue", "--only", "nope"]) == 2
+    code, out, _ = opengaff("study", "report", "--scene", "demo", "--json", str(js),
+                             "--out", str(tmp_path / "cli"))
+    assert code == 0 and (tmp_path / "cli" / "ablations.md").read_text() == md.read_text()
+    assert out.startswith("# Ablations on `demo`") and "wrote " in out
+    js.write_text("{")
+    code, _, err = opengaff("study", "report", "--json", str(js), "--out", str(tmp_path / "bad"))
+    assert code == 1 and err.splitlines() == [f"opengaff: error: {js}: not valid JSON "
+                                              "(Expecting property name enclosed in double quotes, line 1)"]
+
+
+def test_queue_command_prints_the_chosen_variants(opengaff):
+    code, out, err = opengaff("study", "queue", "--profile", "paper", "--only", "wo-ld,wo-gff",
+                               "--only", "full")
+    by = {v.name: v for v in VARIANTS}
+    assert code == 0 and out.splitlines() == [
+        shlex.join(c) for c in queue_commands("paper", [by["wo-ld"], by["wo-gff"], by["full"]])]
+    assert out.splitlines()[2] == "dvc exp run --queue -n full"
+    assert "opengaff study report" in err
+    code, out, _ = opengaff("study", "queue")
+    assert code == 0 and len(out.splitlines()) == len(VARIANTS)
+
+
+def test_command_line_mistakes_are_one_line_and_exit_2(opengaff):
+    code, out, err = opengaff("study", "queue", "--only", "nope")
+    assert (code, out) == (2, "") and err.splitlines() == [
+        f"opengaff: error: --only: unknown variant 'nope' (known: {', '.join(v.name for v in VARIANTS)})"]
+    code, _, err = opengaff("study", "queue", "--bogus")
+    assert code == 2 and err.splitlines() == ["opengaff study queue: error: No such option: --bogus"]

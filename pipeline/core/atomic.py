@@ -11,10 +11,11 @@ and the cause ("no space left on device"), which the CLI prints as one line.
 
 from __future__ import annotations
 
+import csv
 import io
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -75,6 +76,19 @@ def output_error(path: Path, e: OSError) -> OutputError:
 
 
 @contextmanager
+def _removed_on_error(tmp: Path, path: Path) -> Iterator[None]:
+    """Any failure of the block removes the temporary `tmp`; a file-system one becomes an OutputError naming `path`."""
+    try:
+        yield
+    except OSError as e:
+        _remove(tmp)
+        raise output_error(path, e) from None
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+@contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """Yield a temporary sibling path to write `path` through; renamed into place when the block succeeds."""
     path = Path(path)
@@ -85,15 +99,9 @@ def atomic_path(path: Path) -> Iterator[Path]:
     clean_stale(path)
     tmp = tmp_sibling(path)
     _remove(tmp)
-    try:
+    with _removed_on_error(tmp, path):
         yield tmp
         os.replace(tmp, path)
-    except OSError as e:
-        _remove(tmp)
-        raise output_error(path, e) from None
-    except BaseException:
-        _remove(tmp)
-        raise
 
 
 @contextmanager
@@ -110,6 +118,16 @@ def atomic_open(path: Path, mode: str = "w", **kw: Any) -> Iterator[IO]:
 def write_text(path: Path, text: str) -> None:
     with atomic_open(path, "w") as f:
         f.write(text)
+
+
+def write_csv(path: Path, header: Sequence[Any], rows: Iterable[Sequence[Any]]) -> None:
+    """The one CSV writer of the stages (dvc plots reads these): csv.writer's default dialect (comma, CRLF line
+    ends, minimal quoting), UTF-8, written atomically. Cells are written as given (None as an empty cell), so the
+    caller formats its numbers."""
+    with atomic_open(path, "w") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
 
 
 def save_torch_atomic(obj: Any, path: Path, what: str = "checkpoint") -> None:
@@ -139,16 +157,10 @@ def atomic_dir(path: Path) -> Iterator[Path]:
         tmp.mkdir()
     except OSError as e:
         raise output_error(path, e) from None
-    try:
+    with _removed_on_error(tmp, path):
         yield tmp
         old = tmp_sibling(path, "old")
         if path.exists() or path.is_symlink():
             os.replace(path, old)
         os.replace(tmp, path)
         _remove(old)
-    except OSError as e:
-        _remove(tmp)
-        raise output_error(path, e) from None
-    except BaseException:
-        _remove(tmp)
-        raise

@@ -14,16 +14,16 @@ One-hot attention per object gives purity 1 everywhere; uniform attention over o
 1 / n_objects. Entries that receive (almost) no mass carry no evidence: they are reported with their mass so a
 reader can ignore them, and the weighted mean ignores them by construction.
 
-Library only (tensors / numpy in, numpy out); `python -m pipeline.metrics.codebook_viz SCENE` is a thin driver over
-the stores (documented in `main`).
+Library (tensors / numpy in, numpy out), and `figures()`, the body of `opengaff codebook-viz SCENE [--view NAME]
+[--level l] [--k 2] [--views eval|all] [--out DIR]`: a thin driver over a trained scene's stores.
 """
 
 from __future__ import annotations
 
-import argparse
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -150,12 +150,13 @@ def purity_table(p: Purity, names: Mapping[int, str], level: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-# ----------------------------------------------------------------------------------------------- driver
-def main(argv: Sequence[str] | None = None) -> int:
-    """python -m pipeline.metrics.codebook_viz SCENE [--view NAME] [--level l] [--k 2] [--views eval|all] [--out DIR]
+# ------------------------------------------------------------------------- `opengaff codebook-viz` (pipeline/cli.py)
+def figures(scene: str, view: str | None = None, level: str = "l", k: int = 2, views: Literal["eval", "all"] = "all",
+            out: Path | None = None) -> None:
+    """The figure of one view and the purity table of a level, from the stores.
 
     Reads data/artifacts/SCENE/{views,stage1,stage2}.zarr and data/scenes/SCENE/oracle/{masks,objects.json};
-    writes DIR (default data/artifacts/SCENE/codebook/) codebook_<view>_<level>.png and purity_<level>.md."""
+    writes OUT (default data/artifacts/SCENE/codebook/) codebook_<view>_<level>.png and purity_<level>.md."""
     from PIL import Image
 
     from pipeline.core.schemas import VIEWS
@@ -164,24 +165,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pipeline.models.trained import load_decoders, load_stage1
     from pipeline.scene.lerf import read_objects
 
-    ap = argparse.ArgumentParser(prog="python -m pipeline.metrics.codebook_viz")
-    ap.add_argument("scene")
-    ap.add_argument("--view", default=None, help="image name or stem (default: the first eval view)")
-    ap.add_argument("--level", default="l")
-    ap.add_argument("--k", type=int, default=2)
-    ap.add_argument("--views", choices=("eval", "all"), default="all", help="views the purity is computed over")
-    ap.add_argument("--out", type=Path, default=None)
-    a = ap.parse_args(argv)
-    art, scene_dir = Path("data/artifacts") / a.scene, Path("data/scenes") / a.scene
-    views = open_store(art / "views.zarr", VIEWS)
+    if k < 1:
+        raise ParamError(f"--k: must be >= 1, got {k}")
+    art, scene_dir = Path("data/artifacts") / scene, Path("data/scenes") / scene
+    store = open_store(art / "views.zarr", VIEWS)
     model = load_stage1(art / "stage1.zarr", "cpu")
     levels, decoders, _ = load_decoders(art / "stage2.zarr", "cpu")
-    if a.level not in levels:
-        raise ParamError(f"--level: {a.level!r} is not a trained level ({levels})")
-    li = levels.index(a.level)
-    names_all = views.names("names")
+    if level not in levels:
+        raise ParamError(f"--level: {level!r} is not a trained level ({levels})")
+    li = levels.index(level)
+    names_all = store.names("names")
     stems = [Path(n).stem for n in names_all]
-    H, W = views.sizes["H"], views.sizes["W"]
+    H, W = store.sizes["H"], store.sizes["W"]
 
     def oracle(i: int) -> np.ndarray:
         m = Image.open(scene_dir / "oracle" / "masks" / f"{stems[i]}.png")
@@ -191,22 +186,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     objects = read_objects(scene_dir)
     n_obj = max(objects) if objects else 0
-    Ks, w2cs = torch.as_tensor(views["K"]), torch.as_tensor(views["w2c"])
-    pool = np.flatnonzero(views["eval"]) if a.views == "eval" else np.arange(len(names_all))
-    view = (stems.index(Path(a.view).stem) if a.view else int((np.flatnonzero(views["eval"]).tolist() or [0])[0]))
-    out = a.out or art / "codebook"
-    attn = view_attention(model.gaussians, model.field, decoders[li], Ks[view], w2cs[view], W, H, li)
-    rgb = views["images"][view]  # the captured image: what the entries are read against
-    pic = codebook_figure(rgb, attn.numpy(), oracle(view), objects, a.k,
-                          title=f"{a.scene} {names_all[view]} level {a.level}")
-    p1 = save_png(out / f"codebook_{stems[view]}_{a.level}.png", pic)
+    Ks, w2cs = torch.as_tensor(store["K"]), torch.as_tensor(store["w2c"])
+    pool = np.flatnonzero(store["eval"]) if views == "eval" else np.arange(len(names_all))
+    if view is not None and Path(view).stem not in stems:
+        raise ParamError(f"--view: {view!r} is not a view of {scene} (e.g. {names_all[0]})")
+    vi = stems.index(Path(view).stem) if view else int((np.flatnonzero(store["eval"]).tolist() or [0])[0])
+    out = out or art / "codebook"
+    attn = view_attention(model.gaussians, model.field, decoders[li], Ks[vi], w2cs[vi], W, H, li)
+    rgb = store["images"][vi]  # the captured image: what the entries are read against
+    pic = codebook_figure(rgb, attn.numpy(), oracle(vi), objects, k, title=f"{scene} {names_all[vi]} level {level}")
+    p1 = save_png(out / f"codebook_{stems[vi]}_{level}.png", pic)
     pur, _ = purity_over_views(model.gaussians, model.field, decoders[li], Ks[pool], w2cs[pool],
                                np.stack([oracle(int(i)) for i in pool]), li, n_obj)
-    p2 = out / f"purity_{a.level}.md"
-    p2.write_text(purity_table(pur, objects, a.level))
+    p2 = out / f"purity_{level}.md"
+    p2.write_text(purity_table(pur, objects, level))
     print(f"wrote {p1} and {p2}; mean purity {pur.overall:.3f}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,7 +9,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.core.atomic import atomic_open
+from pipeline.core.atomic import write_csv
 from pipeline.core.errors import ParamError
 from pipeline.metrics import lerf2d, lerf3d
 from pipeline.metrics.classes import ClassList
@@ -124,12 +123,9 @@ def summary(pairs: list[PairScore], points: dict, absent: dict | None = None) ->
 
 
 def write_pair_csv(path: Path, pairs: list[PairScore]) -> None:
-    with atomic_open(path) as f:
-        w = csv.writer(f)
-        w.writerow(["pair", "frame", "category", "iou_2d", "loc_hit", "level_2d", "iou_3d", "n_selected"])
-        for i, p in enumerate(pairs):
-            w.writerow([i, p.frame, p.category, f"{p.r2d.iou:.6f}", int(p.r2d.hit), p.r2d.level,
-                        f"{p.r3d.iou:.6f}", p.n_selected])
+    write_csv(path, ["pair", "frame", "category", "iou_2d", "loc_hit", "level_2d", "iou_3d", "n_selected"],
+              ([i, p.frame, p.category, f"{p.r2d.iou:.6f}", int(p.r2d.hit), p.r2d.level, f"{p.r3d.iou:.6f}",
+                p.n_selected] for i, p in enumerate(pairs)))
 
 
 def write_pictures(folder: Path, q, pairs: list[PairScore]) -> int:

@@ -3,25 +3,25 @@
 One variant = a few parameter overrides of one settings profile (the defaults are the full method). Queue them,
 run the queue, then turn `dvc exp show --json` into a Markdown table and a bar chart:
 
-    python -m pipeline.metrics.study queue --profile demo           # prints the `dvc exp run --queue ...` commands
-    python -m pipeline.metrics.study queue --profile demo --run     # ... and runs them (queues only; nothing trains yet)
-    dvc queue start -j 1                                    # runs the queued experiments one after another
-    dvc queue status                                        # (wait until every one is Success/Failed)
-    python -m pipeline.metrics.study report --scene demo            # runs `dvc exp show --json` itself, writes
-                                                            #   data/study/ablations.md + ablations.png
+    opengaff study queue --profile demo           # prints the `dvc exp run --queue ...` commands
+    opengaff study queue --profile demo --run     # ... and runs them (queues only; nothing trains yet)
+    opengaff study queue --only wo-ld,wo-gff      # only these variants (or --only wo-ld --only wo-gff)
+    dvc queue start -j 1                          # runs the queued experiments one after another
+    dvc queue status                              # (wait until every one is Success/Failed)
+    opengaff study report --scene demo            # runs `dvc exp show --json` itself, writes
+                                                  #   data/study/ablations.md + ablations.png
 
 `report --json FILE` reads a saved `dvc exp show --json` instead. Overrides use Hydra's `++key=value` (add or
 override), because a profile usually does not list the switch yet. Each experiment reruns only the stages whose
 params changed (stage 1 and downstream, or stage 2 and downstream); the other scenes' stages are unchanged and
 come from the cache. `-j 1` because the stages already use every core (CPU) or the one GPU.
 
-Library part (no CLI, no params.yaml): VARIANTS, queue_commands(), rows_from_exp_show(), markdown_table(),
-write_report().
+Library part (no params.yaml): VARIANTS, queue_commands(), rows_from_exp_show(), markdown_table(), write_report();
+`queue()` and `report()` are the bodies of the two commands (registered in pipeline/cli.py).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import shlex
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.errors import InputError
+from pipeline.core.errors import InputError, ParamError
 
 
 @dataclass(frozen=True)
@@ -183,40 +183,36 @@ def write_report(exp_show: list, scene: str, out_dir: Path) -> tuple[Path, Path]
     return md, Path(png)
 
 
-# ----------------------------------------------------------------------------------------------- CLI
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pipeline.metrics.study", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    q = sub.add_parser("queue", help="print (or --run) the dvc exp run --queue commands")
-    q.add_argument("--profile", default="demo")
-    q.add_argument("--only", nargs="*", default=None, help="variant names (default: all)")
-    q.add_argument("--run", action="store_true", help="run the commands (queue the experiments)")
-    r = sub.add_parser("report", help="dvc exp show --json -> ablations.md + ablations.png")
-    r.add_argument("--scene", default="demo")
-    r.add_argument("--json", type=Path, default=None, help="a saved `dvc exp show --json` (default: run it)")
-    r.add_argument("--out", type=Path, default=Path("data/study"))
-    a = ap.parse_args(argv)
-    if a.cmd == "queue":
-        known = {v.name: v for v in VARIANTS}
-        bad = [n for n in (a.only or []) if n not in known]
-        if bad:
-            print(f"--only: unknown variant {bad[0]!r} (known: {', '.join(known)})", file=sys.stderr)
-            return 2
-        chosen = [known[n] for n in a.only] if a.only else list(VARIANTS)
-        for cmd in queue_commands(a.profile, chosen):
-            print(shlex.join(cmd))
-            if a.run:
-                subprocess.run(cmd, check=True)
-        if not a.run:
-            print("# then: dvc queue start -j 1 && python -m pipeline.metrics.study report", file=sys.stderr)
-        return 0
-    text = a.json.read_text() if a.json else subprocess.run(
-        ["dvc", "exp", "show", "--json", "--all-commits"], check=True, capture_output=True, text=True).stdout
-    md, png = write_report(json.loads(text), a.scene, a.out)
+# ------------------------------------------------------------------------------- `opengaff study` (pipeline/cli.py)
+def queue(profile: str = "demo", only: Sequence[str] | None = None, run: bool = False) -> None:
+    """Print the `dvc exp run --queue` commands of the chosen variants (default: all); with run, run them too."""
+    known = {v.name: v for v in VARIANTS}
+    names = [n for item in (only or []) for n in item.split(",") if n]  # --only a --only b, or --only a,b
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ParamError(f"--only: unknown variant {bad[0]!r} (known: {', '.join(known)})")
+    chosen = [known[n] for n in names] if names else list(VARIANTS)
+    for cmd in queue_commands(profile, chosen):
+        print(shlex.join(cmd), flush=True)
+        if run and subprocess.run(cmd).returncode != 0:  # dvc has said why on stderr
+            raise InputError(f"{shlex.join(cmd[:4])} -n {cmd[5]}: failed")
+    if not run:
+        print("# then: dvc queue start -j 1 && opengaff study report", file=sys.stderr)
+
+
+def report(scene: str = "demo", exp_show: Path | None = None, out: Path = Path("data/study")) -> None:
+    """ablations.md + ablations.png from a saved `dvc exp show --json` (default: run it), and print the table."""
+    if exp_show is None:
+        r = subprocess.run(["dvc", "exp", "show", "--json", "--all-commits"], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise InputError(f"dvc exp show: {(r.stderr.strip().splitlines() or ['failed'])[-1]}")
+        text, where = r.stdout, "dvc exp show --json"
+    else:
+        text, where = exp_show.read_text(), str(exp_show)
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{where}: not valid JSON ({e.msg}, line {e.lineno})") from None
+    md, png = write_report(doc, scene, out)
     print(md.read_text())
     print(f"wrote {md} and {png}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

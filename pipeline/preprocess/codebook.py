@@ -24,6 +24,7 @@ from sklearn.metrics.pairwise import cosine_distances
 
 from pipeline.core.errors import InputError, ParamError
 from pipeline.core.progress import Progress
+from pipeline.preprocess.pca import check_rows
 
 
 @dataclass(frozen=True)
@@ -46,12 +47,7 @@ class CodebookResult:
 
 
 def _unit_rows(features: np.ndarray) -> np.ndarray:
-    x = np.asarray(features)
-    if x.ndim != 2:
-        raise InputError(f"features: expected a [R, D] matrix, got shape {x.shape}")
-    bad = int((~np.isfinite(x).all(axis=1)).sum())
-    if bad:
-        raise InputError(f"features: {bad} of {x.shape[0]} rows contain NaN/inf")
+    x = check_rows(features, "features")
     norms = np.linalg.norm(x.astype(np.float64), axis=1)
     if (norms == 0).any():
         raise InputError(f"features: {int((norms == 0).sum())} of {x.shape[0]} rows are all zero (no direction)")
@@ -126,20 +122,27 @@ def spherical_kmeans(features: np.ndarray, k: int, n_init: int = 4, max_iter: in
     return best
 
 
-def build_codebook(features: np.ndarray, k_min: int, k_max: int, n_init: int = 4, max_iter: int = 100,
-                   tol: float = 1e-6, silhouette_sample: int = 10000, seed: int = 0,
-                   device: str | torch.device = "cpu") -> CodebookResult:
-    """Search k in [k_min, k_max], keep the k of the best silhouette (ties: the smaller k), codebook = means."""
-    x = _unit_rows(features)  # [R, D] also validates
-    r = x.shape[0]
+def check_search(k_min: int, k_max: int, silhouette_sample: int, n_init: int) -> None:
+    """The settings checks that need no data (the stage runs them on params.yaml before any store is opened)."""
     if k_min < 2:
         raise ParamError(f"codebook.k_min: must be >= 2, got {k_min}")
     if k_min > k_max:
         raise ParamError(f"codebook.k_min: {k_min} is larger than k_max {k_max}")
-    if k_max > r:
-        raise ParamError(f"codebook.k_max: {k_max} is larger than the number of feature rows {r}")
     if silhouette_sample < 2:
         raise ParamError(f"codebook.silhouette_sample: must be >= 2, got {silhouette_sample}")
+    if n_init < 1:
+        raise ParamError(f"codebook.n_init: must be >= 1, got {n_init}")
+
+
+def build_codebook(features: np.ndarray, k_min: int, k_max: int, n_init: int = 4, max_iter: int = 100,
+                   tol: float = 1e-6, silhouette_sample: int = 10000, seed: int = 0,
+                   device: str | torch.device = "cpu") -> CodebookResult:
+    """Search k in [k_min, k_max], keep the k of the best silhouette (ties: the smaller k), codebook = means."""
+    check_search(k_min, k_max, silhouette_sample, n_init)  # before the features are read
+    x = _unit_rows(features)  # [R, D] also validates
+    r = x.shape[0]
+    if k_max > r:
+        raise ParamError(f"codebook.k_max: {k_max} is larger than the number of feature rows {r}")
     rng = np.random.default_rng([seed, 0x5111])
     rows = np.arange(r) if r <= silhouette_sample else np.sort(rng.choice(r, silhouette_sample, replace=False))
     dist = cosine_distances(x[rows])  # [n, n] float32, computed once for every k

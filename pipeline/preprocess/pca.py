@@ -22,7 +22,8 @@ class PcaResult:
     codes: np.ndarray  # float32 [R, d] = (X - mean) @ components.T
 
 
-def _check_rows(x: np.ndarray, name: str) -> np.ndarray:
+def check_rows(x: np.ndarray, name: str) -> np.ndarray:
+    """x as an array, checked to be a [R, D] matrix of finite rows (the PCA's and the codebook's input check)."""
     x = np.asarray(x)
     if x.ndim != 2:
         raise InputError(f"{name}: expected a [R, D] matrix, got shape {x.shape}")
@@ -34,7 +35,7 @@ def _check_rows(x: np.ndarray, name: str) -> np.ndarray:
 
 def fit_pca(features: np.ndarray, dim: int = 16) -> PcaResult:
     """Fit on every row of features [R, D] and return the model and the codes of those rows."""
-    x = _check_rows(features, "features").astype(np.float64)
+    x = check_rows(features, "features").astype(np.float64)
     r, d_in = x.shape
     if not 1 <= dim <= min(r, d_in):
         raise ParamError(f"pca.dim: must be in [1, min(rows, D)] = [1, {min(r, d_in)}], got {dim}")
@@ -46,7 +47,7 @@ def fit_pca(features: np.ndarray, dim: int = 16) -> PcaResult:
 
 def pca_transform(model: PcaResult, features: np.ndarray) -> np.ndarray:
     """float32 [R, d] codes (X - mean) @ components.T, computed in float64."""
-    x = _check_rows(features, "features").astype(np.float64)
+    x = check_rows(features, "features").astype(np.float64)
     if x.shape[1] != model.mean.shape[0]:
         raise InputError(f"features: {x.shape[1]} columns, the PCA was fitted on {model.mean.shape[0]}")
     return ((x - model.mean.astype(np.float64)) @ model.components.astype(np.float64).T).astype(np.float32)
@@ -54,7 +55,7 @@ def pca_transform(model: PcaResult, features: np.ndarray) -> np.ndarray:
 
 def pca_inverse_transform(model: PcaResult, codes: np.ndarray) -> np.ndarray:
     """float32 [R, D] = codes @ components + mean (the closest point of the PCA subspace)."""
-    c = _check_rows(codes, "codes").astype(np.float64)
+    c = check_rows(codes, "codes").astype(np.float64)
     if c.shape[1] != model.components.shape[0]:
         raise InputError(f"codes: {c.shape[1]} columns, the PCA has {model.components.shape[0]} components")
     return (c @ model.components.astype(np.float64) + model.mean.astype(np.float64)).astype(np.float32)

@@ -36,6 +36,7 @@ from PIL import Image
 
 from pipeline.core.errors import InputError
 from pipeline.core.progress import Progress, log
+from pipeline.scene.axes import opencv_from_blender
 from pipeline.scene.lerf import IMAGE_EXTS, ImportConfig, Views, load_rgb, scale_K, split, target_size
 from pipeline.scene.ply import read_ply_vertices
 
@@ -110,13 +111,6 @@ def _as_int(a: np.ndarray, path: Path, field: str, hi: int) -> np.ndarray:
 
 
 # -------------------------------------------------------------------------------------------------------- poses
-
-
-def opencv_from_blender(c2w: np.ndarray) -> np.ndarray:
-    """Blender/NeRF camera-to-world -> OpenCV (negate the camera y and z axes); its own inverse."""
-    out = np.array(c2w, dtype=np.float64, copy=True)
-    out[:3, 1:3] *= -1.0
-    return out
 
 
 def select_frames(numbers: list[int], frame_skip: int) -> tuple[list[int], str | None]:

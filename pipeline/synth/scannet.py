@@ -22,6 +22,7 @@ import numpy as np
 
 from pipeline.core.errors import ParamError
 from pipeline.core.progress import log, track
+from pipeline.scene.axes import blender_from_opencv
 from pipeline.synth.config import SynthConfig
 from pipeline.synth.geometry import Primitive, SceneGeometry, rowmul
 from pipeline.synth.io import atomic_dir, write_jpg, write_json, write_ply, write_png
@@ -120,13 +121,6 @@ def room_mesh(scene: SceneGeometry, n_target: int) -> dict[str, np.ndarray]:
 
 def _mat_txt(m: np.ndarray) -> str:
     return "".join(" ".join(f"{x + 0.0:f}" for x in row) + "\n" for row in m)
-
-
-def blender_from_opencv(c2w: np.ndarray) -> np.ndarray:
-    """OpenGaussian's colmap->blender step: negate the camera y and z axes (columns 1, 2 of the rotation)."""
-    out = np.array(c2w, dtype=np.float64, copy=True)
-    out[:3, 1:3] *= -1.0
-    return out
 
 
 def write_scannet_scene(out_dir: Path, cfg: SynthConfig) -> SynthSummary:
