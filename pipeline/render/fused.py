@@ -104,11 +104,9 @@ def _transmit(a, T, done):
 
 
 @triton.jit
-def _fwd_kernel(ids_ptr, off_ptr, m2_ptr, con_ptr, op_ptr, sop_ptr, col_ptr, feat_ptr, bg_ptr,
-                out_ptr, tf_ptr, sout_ptr, stf_ptr,
-                N, W, H, TW, NT,
-                D: tl.constexpr, F: tl.constexpr, DP: tl.constexpr, FP: tl.constexpr, HAS_SEM: tl.constexpr,
-                TS: tl.constexpr, ROWS: tl.constexpr, BK: tl.constexpr, PREC: tl.constexpr):
+def _program_pixels(off_ptr, W, H, TW, NT, TS: tl.constexpr, ROWS: tl.constexpr):
+    """This program's pixels (forward and backward walk the same ones): a band of ROWS rows of one TS x TS tile,
+    as camera, column/row [P], inside the image [P], pixel centres [P], and its tile list [start, end)."""
     pid = tl.program_id(0)
     NSUB: tl.constexpr = TS // ROWS
     tid = pid // NSUB  # camera * n_tiles + tile: the tile list this program walks
@@ -124,6 +122,17 @@ def _fwd_kernel(ids_ptr, off_ptr, m2_ptr, con_ptr, op_ptr, sop_ptr, col_ptr, fea
     py = iy.to(tl.float32) + 0.5
     start = tl.load(off_ptr + tid)
     end = tl.load(off_ptr + tid + 1)
+    return cam, ix, iy, inside, px, py, start, end
+
+
+@triton.jit
+def _fwd_kernel(ids_ptr, off_ptr, m2_ptr, con_ptr, op_ptr, sop_ptr, col_ptr, feat_ptr, bg_ptr,
+                out_ptr, tf_ptr, sout_ptr, stf_ptr,
+                N, W, H, TW, NT,
+                D: tl.constexpr, F: tl.constexpr, DP: tl.constexpr, FP: tl.constexpr, HAS_SEM: tl.constexpr,
+                TS: tl.constexpr, ROWS: tl.constexpr, BK: tl.constexpr, PREC: tl.constexpr):
+    P: tl.constexpr = TS * ROWS
+    cam, ix, iy, inside, px, py, start, end = _program_pixels(off_ptr, W, H, TW, NT, TS, ROWS)
     dch = tl.arange(0, DP)
     fch = tl.arange(0, FP)
     T = tl.full([P], 1.0, tl.float32)
@@ -182,21 +191,8 @@ def _bwd_kernel(ids_ptr, off_ptr, m2_ptr, con_ptr, op_ptr, sop_ptr, col_ptr, fea
                 N, W, H, TW, NT,
                 D: tl.constexpr, F: tl.constexpr, DP: tl.constexpr, FP: tl.constexpr, HAS_SEM: tl.constexpr,
                 TS: tl.constexpr, ROWS: tl.constexpr, BK: tl.constexpr, PREC: tl.constexpr):
-    pid = tl.program_id(0)
-    NSUB: tl.constexpr = TS // ROWS
-    tid = pid // NSUB  # camera * n_tiles + tile: the tile list this program walks
-    sub = pid % NSUB  # which band of ROWS pixel rows of the tile
-    cam = tid // NT
-    tile = tid % NT
     P: tl.constexpr = TS * ROWS
-    p = tl.arange(0, P)
-    ix = (tile % TW) * TS + p % TS
-    iy = (tile // TW) * TS + sub * ROWS + p // TS
-    inside = (ix < W) & (iy < H)
-    px = ix.to(tl.float32) + 0.5
-    py = iy.to(tl.float32) + 0.5
-    start = tl.load(off_ptr + tid)
-    end = tl.load(off_ptr + tid + 1)
+    cam, ix, iy, inside, px, py, start, end = _program_pixels(off_ptr, W, H, TW, NT, TS, ROWS)
     dch = tl.arange(0, DP)
     fch = tl.arange(0, FP)
     pix = (cam * H + iy) * W + ix
