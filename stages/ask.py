@@ -12,23 +12,27 @@ from pipeline.core.context import StageContext
 from pipeline.core.errors import InputError
 from pipeline.core.schemas import VIEWS
 from pipeline.core.store import open_store
-from pipeline.metrics.lerf2d import predict_mask
+from pipeline.metrics.lerf2d import segment_levels
+from pipeline.metrics.report import MetricsConfig
 from pipeline.models.trained import load_decoders, load_stage1
 from pipeline.preprocess.embedding import EmbedConfig, make_text_encoder
-from pipeline.query.answer import QueryConfig, SceneQuerier
+from pipeline.query.answer import QueryConfig, SceneQuerier, answer_view
 from pipeline.scene.labels import sanitize_category
 from pipeline.scene.ply import write_selected_gaussians
 
 NAME = "ask"
-NAMESPACES = ("query", "embed")
+NAMESPACES = ("query", "embed", "metrics")  # metrics: the 2D protocol and mask threshold of the 2D answer
 
 
 def ask(ctx: StageContext, text: str, view: str | None, out: Path | None) -> None:
-    """Answer one free-text query (the CLI's `opengaff ask`)."""
+    """Answer one free-text query (the CLI's `opengaff ask`) at one view: the query stage's answer
+    (pipeline.query.answer.answer_view), and the 2D mask the metrics would score (metrics.protocol's level and
+    clean-up, metrics.mask_thresh)."""
     from pipeline.core.viz import heatmap_overlay, mask_overlay, save_png
 
     scene = ctx.paths.scene
     cfg, embed = ctx.get("query", QueryConfig), ctx.get("embed", EmbedConfig)
+    metrics = ctx.get("metrics", MetricsConfig)
     if not text.strip():
         raise InputError("ask: the query text is empty")
     device = ctx.device
@@ -48,16 +52,16 @@ def ask(ctx: StageContext, text: str, view: str | None, out: Path | None) -> Non
     H, W = views.sizes["H"], views.sizes["W"]
     K = torch.as_tensor(views["K"][v:v + 1], device=device)
     vm = torch.as_tensor(views["w2c"][v:v + 1], device=device)
-    pos = sq.encode([text])
+    a = answer_view(sq, [text], K, vm, W, H)
     rgb = sq.rgb(K, vm, W, H)
-    r = sq.maps(pos, K, vm, W, H)[:, 0].cpu().numpy()  # [L, H, W]
-    sel = sq.select(pos)  # the no-match rule of the query stage and the metrics
+    r = a.relevancy[:, 0].cpu().numpy()  # [L, H, W]
+    sel = a.selection  # the no-match rule of the query stage and the metrics
     matched = bool(sel.matched[0])
     chosen = sel.selected[0]
-    mask3d = sq.mask(chosen, K, vm, W, H).cpu().numpy()
-    level = int(r.max(axis=(1, 2)).argmax())
+    mask3d = a.pred3d[0].cpu().numpy()
+    level, masks2d, _ = segment_levels(r, metrics.protocol, metrics.mask_thresh)
     peak = float(r.max())
-    mask2d = predict_mask(r[level])[0] if matched else np.zeros((H, W), bool)
+    mask2d = masks2d[level] if matched else np.zeros((H, W), bool)
     n_sel = int(chosen.sum())
     out = out or ctx.paths.artifacts / "ask" / sanitize_category(text)
     out.mkdir(parents=True, exist_ok=True)
@@ -75,4 +79,4 @@ def ask(ctx: StageContext, text: str, view: str | None, out: Path | None) -> Non
               f"{cfg.selection.no_match}); empty results in {out}")
     else:
         print(f"'{text}': {n_sel} of {len(g['means'])} Gaussians selected (level {levels[sel.level[0]]}), peak 2D "
-              f"relevancy {peak:.3f} at level {levels[level]} in {names[v]}; results in {out}")
+              f"relevancy {peak:.3f}, 2D answer at level {levels[level]} in {names[v]}; results in {out}")

@@ -11,7 +11,7 @@ from pipeline.core.schemas import QUERY, STAGE1, VIEWS
 from pipeline.core.store import StoreWriter, open_store
 from pipeline.metrics.classes import scannet_classes, scene_classes
 from pipeline.models.trained import load_decoders, load_stage1
-from pipeline.preprocess.embedding import EmbedConfig, make_text_encoder
+from pipeline.preprocess.embedding import EMBED_BACKENDS, EmbedConfig, make_text_encoder
 from pipeline.query.answer import (
     QueryConfig,
     SceneQuerier,
@@ -42,7 +42,7 @@ def run(ctx: StageContext) -> None:
     H, W = views.sizes["H"], views.sizes["W"]
     frames = match_frames(ctx.paths.scene_dir / "label", names, known, (H, W))
     ceiling = None
-    if embed.backend == "oracle" and (ctx.paths.scene_dir / "oracle" / "masks").is_dir() and frames:
+    if EMBED_BACKENDS[embed.backend].ceiling and (ctx.paths.scene_dir / "oracle" / "masks").is_dir() and frames:
         ceiling = oracle_ceiling(model, views, ctx.paths.scene_dir, frames, text, device)
     sq = SceneQuerier(model, decoders, text, cfg, device)  # m_i and the kNN once, for every query below
     answers = answer_frames(sq, frames, views["K"], views["w2c"], (H, W), ceiling)

@@ -7,7 +7,13 @@ from pipeline.core.progress import log
 from pipeline.core.resume import ItemCheckpoints, files_digest
 from pipeline.core.schemas import MASKS, VIEWS
 from pipeline.core.store import StoreWriter, open_store
-from pipeline.preprocess.segmentation import SegmentConfig, make_segmenter, segment_views, segmenter_inputs
+from pipeline.preprocess.segmentation import (
+    SEGMENT_BACKENDS,
+    SegmentConfig,
+    make_segmenter,
+    segment_views,
+    segmenter_inputs,
+)
 
 NAME = "segment"
 NAMESPACES = ("segment",)
@@ -33,7 +39,7 @@ def run(ctx: StageContext) -> None:
         r = segment_views(images, names, cfg, segmenter, ckpt, write_seg)
         for k in ("offsets", "counts", "boxes", "scores", "view", "level", "mask", "bits", "bit_offset", "crop"):
             w.write(k, getattr(r, k))
-        if cfg.backend == "oracle":
+        if SEGMENT_BACKENDS[cfg.backend].object_ids:
             w.write("object", r.object)
     ckpt.clear()
     log(f"[segment] {len(r.view)} masks over {V} views x {len(cfg.levels)} levels ({r.work_done} views segmented "

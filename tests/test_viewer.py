@@ -31,9 +31,10 @@ from pipeline.query.viewer import (
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _ctx():
-    from stages import view as mod
+def _ctx(stage: str = "view"):
+    import importlib
 
+    mod = importlib.import_module(f"stages.{stage}")
     return make_context(mod.NAME, mod.NAMESPACES, "demo", None, ROOT / "params.yaml", ROOT)
 
 
@@ -51,7 +52,7 @@ def asked(scene, tmp_path_factory):
     from stages.ask import ask
 
     out = tmp_path_factory.mktemp("ask")
-    ask(_ctx(), "white plate", None, out)
+    ask(_ctx("ask"), "white plate", None, out)
     return out, json.loads((out / "answer.json").read_text())
 
 

@@ -19,6 +19,7 @@ import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
 import yaml
@@ -51,6 +52,17 @@ class BaseParams:
     def validate(self) -> None:
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
             raise ParamError(f"base.device: expected auto, cpu, cuda or cuda:N, got {self.device!r}")
+
+
+def choices(registry: Mapping[str, Any]) -> Any:
+    """The Literal of a registry's names, as the annotation of the config field that picks an entry.
+
+    Why: the names live in one place (the registry), so a new entry is a valid setting without editing a Literal
+    elsewhere, and `from_dict` still refuses any other name in one line naming the key and the choices."""
+    names = tuple(registry)
+    if not names or not all(isinstance(n, str) for n in names):
+        raise TypeError(f"a registry needs string names, got {names!r}")  # a bug in a registry
+    return Literal[names]
 
 
 def _type_name(tp: Any) -> str:

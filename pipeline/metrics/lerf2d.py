@@ -8,13 +8,13 @@ Per (frame, query), per level (reference/langsplat_protocol.md §3.3-3.5):
                 hit when any candidate lies in any GT box of the category (edges inclusive).
 Box filter: V1 cv2.filter2D with a 30x30 ones/900 kernel (default anchor (15, 15), BORDER_REFLECT_101);
 V2 avg-pool 29x29, stride 1, padding 14, count_include_pad=False. Float32 throughout, like the peers.
+What differs between the two (box filter, clean-up, IoU dtype) is one `Protocol2D` entry of PROTOCOLS each.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal
 
 import cv2
 import numpy as np
@@ -22,16 +22,10 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.core.errors import InputError
+from pipeline.core.params import choices
 from pipeline.scene.labels import CategoryGT, FrameLabels
 
-Protocol2D = Literal["langsplat", "langsplatv2"]
-PROTOCOLS: tuple[str, ...] = ("langsplat", "langsplatv2")
 MASK_THRESH = 0.4  # --mask_thresh in both eval.sh and eval_lerf.sh
-
-
-def _check_protocol(protocol: str) -> None:
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown 2D protocol {protocol!r}; expected one of {PROTOCOLS}")
 
 
 def _as_f32(x: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -45,48 +39,39 @@ def _as_f32(x: np.ndarray | torch.Tensor) -> np.ndarray:
 _V1_KERNEL = np.ones((30, 30), dtype=np.float64) / 900.0  # float64 kernel as np.ones(...)/scale**2 in LangSplat
 
 
-def box_filter(r: np.ndarray, protocol: Protocol2D = "langsplat") -> np.ndarray:
-    """The protocol's relevancy box filter of one map, float32 [H, W] -> float32 [H, W]."""
-    _check_protocol(protocol)
-    r = _as_f32(r)
-    if protocol == "langsplat":
-        return cv2.filter2D(r, -1, _V1_KERNEL)  # BORDER_DEFAULT = BORDER_REFLECT_101
-    t = torch.from_numpy(r)[None, None]                                            # [1, 1, H, W]
+def box_filter_v1(r: np.ndarray) -> np.ndarray:
+    """cv2.filter2D, 30x30 ones/900, default anchor (15, 15): float32 [H, W] -> float32 [H, W]."""
+    return cv2.filter2D(_as_f32(r), -1, _V1_KERNEL)  # BORDER_DEFAULT = BORDER_REFLECT_101
+
+
+def box_filter_v1_reference(r: np.ndarray) -> np.ndarray:
+    """Window-by-window float64 mean (slow, obvious): reflect-101 30x30, rows y-15..y+14."""
+    r = np.asarray(r, dtype=np.float64)
+    h, w = r.shape
+    out = np.empty((h, w), dtype=np.float64)
+    p = np.pad(r, ((15, 14), (15, 14)), mode="reflect")  # numpy "reflect" == OpenCV REFLECT_101
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = p[y:y + 30, x:x + 30].mean()
+    return out
+
+
+def box_filter_v2(r: np.ndarray) -> np.ndarray:
+    """avg-pool 29x29, stride 1, padding 14, count_include_pad=False: float32 [H, W] -> float32 [H, W]."""
+    t = torch.from_numpy(_as_f32(r))[None, None]                                   # [1, 1, H, W]
     out = F.avg_pool2d(t, kernel_size=29, stride=1, padding=14, count_include_pad=False)
     return out[0, 0].numpy()
 
 
-def box_filter_reference(r: np.ndarray, protocol: Protocol2D = "langsplat") -> np.ndarray:
-    """Window-by-window float64 mean (slow, obvious): V1 reflect-101 30x30 rows y-15..y+14; V2 clipped 29x29."""
-    _check_protocol(protocol)
+def box_filter_v2_reference(r: np.ndarray) -> np.ndarray:
+    """Window-by-window float64 mean (slow, obvious): the 29x29 window clipped to the image."""
     r = np.asarray(r, dtype=np.float64)
     h, w = r.shape
     out = np.empty((h, w), dtype=np.float64)
-    if protocol == "langsplat":
-        p = np.pad(r, ((15, 14), (15, 14)), mode="reflect")  # numpy "reflect" == OpenCV REFLECT_101
-        for y in range(h):
-            for x in range(w):
-                out[y, x] = p[y:y + 30, x:x + 30].mean()
-    else:
-        for y in range(h):
-            for x in range(w):
-                out[y, x] = r[max(0, y - 14):y + 15, max(0, x - 14):x + 15].mean()
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = r[max(0, y - 14):y + 15, max(0, x - 14):x + 15].mean()
     return out
-
-
-def smooth_relevancy(r: np.ndarray, protocol: Protocol2D = "langsplat") -> np.ndarray:
-    """r <- 0.5*(box(r) + r), float32 (the in-place update of activate_stream / segmentation_process_cuda)."""
-    r = _as_f32(r)
-    return (np.float32(0.5) * (box_filter(r, protocol) + r)).astype(np.float32)
-
-
-def normalized_relevancy(s: np.ndarray) -> np.ndarray:
-    """clip(2*(s - min)/(max(s - min) + 1e-9) - 1, 0, 1) in float32, op for op as the peers."""
-    out = _as_f32(s)
-    out = out - out.min()
-    out = out / (out.max() + np.float32(1e-9))
-    out = out * np.float32(2.0) + np.float32(-1.0)
-    return np.clip(out, np.float32(0.0), np.float32(1.0))
 
 
 def mode_filter_v1(mask: np.ndarray) -> np.ndarray:
@@ -130,9 +115,63 @@ def mean_filter_v2(mask: np.ndarray) -> np.ndarray:
     return (avg > 0.5)[0, 0].numpy()
 
 
-def clean_mask(mask: np.ndarray, protocol: Protocol2D = "langsplat") -> np.ndarray:
-    _check_protocol(protocol)
-    return mode_filter_v1(mask) if protocol == "langsplat" else mean_filter_v2(mask)
+# ---------------------------------------------------------------------------------------------- protocols
+
+@dataclass(frozen=True)
+class Protocol2D:
+    """What one peer's 2D evaluation does its own way; everything else in this module is shared.
+
+    A new protocol is one more entry in PROTOCOLS (and `metrics.protocol: <name>` accepts it at once)."""
+
+    name: str
+    box_filter: Callable[[np.ndarray], np.ndarray]            # relevancy box filter, float32 [H, W] -> float32
+    box_filter_reference: Callable[[np.ndarray], np.ndarray]  # the same, window by window in float64 (tests)
+    clean_mask: Callable[[np.ndarray], np.ndarray]            # clean-up of the thresholded mask, -> bool [H, W]
+    iou_dtype: type                                           # dtype of the IoU division (V2: torch's float32)
+
+
+PROTOCOLS: dict[str, Protocol2D] = {p.name: p for p in (
+    Protocol2D("langsplat", box_filter_v1, box_filter_v1_reference, mode_filter_v1, np.float64),
+    Protocol2D("langsplatv2", box_filter_v2, box_filter_v2_reference, mean_filter_v2, np.float32),
+)}
+Protocol2DName = choices(PROTOCOLS)  # the `metrics.protocol` setting
+
+
+def get_protocol(protocol: str | Protocol2D) -> Protocol2D:
+    if isinstance(protocol, Protocol2D):
+        return protocol
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown 2D protocol {protocol!r}; expected one of {tuple(PROTOCOLS)}")
+    return PROTOCOLS[protocol]
+
+
+def box_filter(r: np.ndarray, protocol: Protocol2DName | Protocol2D = "langsplat") -> np.ndarray:
+    """The protocol's relevancy box filter of one map, float32 [H, W] -> float32 [H, W]."""
+    return get_protocol(protocol).box_filter(r)
+
+
+def box_filter_reference(r: np.ndarray, protocol: Protocol2DName | Protocol2D = "langsplat") -> np.ndarray:
+    """The protocol's box filter window by window in float64 (slow, obvious; the tests' reference)."""
+    return get_protocol(protocol).box_filter_reference(r)
+
+
+def clean_mask(mask: np.ndarray, protocol: Protocol2DName | Protocol2D = "langsplat") -> np.ndarray:
+    return get_protocol(protocol).clean_mask(mask)
+
+
+def smooth_relevancy(r: np.ndarray, protocol: Protocol2DName | Protocol2D = "langsplat") -> np.ndarray:
+    """r <- 0.5*(box(r) + r), float32 (the in-place update of activate_stream / segmentation_process_cuda)."""
+    r = _as_f32(r)
+    return (np.float32(0.5) * (box_filter(r, protocol) + r)).astype(np.float32)
+
+
+def normalized_relevancy(s: np.ndarray) -> np.ndarray:
+    """clip(2*(s - min)/(max(s - min) + 1e-9) - 1, 0, 1) in float32, op for op as the peers."""
+    out = _as_f32(s)
+    out = out - out.min()
+    out = out / (out.max() + np.float32(1e-9))
+    out = out * np.float32(2.0) + np.float32(-1.0)
+    return np.clip(out, np.float32(0.0), np.float32(1.0))
 
 
 # ---------------------------------------------------------------------------------------------- scoring pieces
@@ -150,12 +189,25 @@ def mask_iou(pred: np.ndarray, gt: np.ndarray, dtype: type = np.float64) -> floa
     return float(dtype(np.logical_and(p, g).sum()) / dtype(union))
 
 
-def predict_mask(r: np.ndarray, protocol: Protocol2D = "langsplat",
+def predict_mask(r: np.ndarray, protocol: Protocol2DName | Protocol2D = "langsplat",
                  mask_thresh: float = MASK_THRESH) -> tuple[np.ndarray, np.ndarray]:
     """One level's predicted mask (bool [H, W]) and the smoothed map whose max picks the level."""
     s = smooth_relevancy(r, protocol)
     raw = normalized_relevancy(s) > mask_thresh
     return clean_mask(raw, protocol), s
+
+
+def segment_levels(relevancy_levels: np.ndarray, protocol: Protocol2DName | Protocol2D = "langsplat",
+                   mask_thresh: float = MASK_THRESH) -> tuple[int, list[np.ndarray], list[float]]:
+    """The protocol's 2D answer to one query: float32 [L, H, W] -> (level kept, bool [H, W] mask per level,
+    max(smoothed r) per level). The level kept is the argmax of those maxima (the first on ties, like the peers'
+    torch/np argmax), never the best IoU; `ask` answers with the same rule the metrics score."""
+    masks, scores = [], []
+    for r in relevancy_levels:
+        pred, s = predict_mask(r, protocol, mask_thresh)
+        masks.append(pred)
+        scores.append(float(s.max()))
+    return int(np.argmax(np.asarray(scores, dtype=np.float32))), masks, scores
 
 
 def localization_candidates(filtered: np.ndarray) -> np.ndarray:
@@ -197,13 +249,13 @@ class Query2DResult:
 
 
 def evaluate_query_2d(relevancy_levels: np.ndarray | torch.Tensor, gt: CategoryGT,
-                      protocol: Protocol2D = "langsplat", mask_thresh: float = MASK_THRESH,
+                      protocol: Protocol2DName | Protocol2D = "langsplat", mask_thresh: float = MASK_THRESH,
                       matched: bool = True) -> Query2DResult:
     """Score one query: relevancy_levels float32 [L, H, W] (raw LERF relevancy per level) against its GT.
 
     matched=False: the query's no-match rule fired (pipeline.query.scores), so the answer is an empty mask and no
     localization point: IoU 0 and a miss (the peers' protocol always answers; ours may say "nothing")."""
-    _check_protocol(protocol)
+    proto = get_protocol(protocol)
     rel = _as_f32(relevancy_levels)
     if rel.ndim == 2:
         rel = rel[None]
@@ -214,30 +266,26 @@ def evaluate_query_2d(relevancy_levels: np.ndarray | torch.Tensor, gt: CategoryG
                          f"label mask is {gt.mask.shape[0]}x{gt.mask.shape[1]}")
     if not np.isfinite(rel).all():
         raise ValueError(f"query {gt.category!r}: relevancy has non-finite values")
-    ious, scores, masks, loc_scores, loc_pts = [], [], [], [], []
-    for r in rel:
-        pred, s = predict_mask(r, protocol, mask_thresh)
-        masks.append(pred)
-        ious.append(mask_iou(pred, gt.mask, np.float64 if protocol == "langsplat" else np.float32))
-        scores.append(float(s.max()))
-        filt = box_filter(r, protocol)  # fresh, unmixed map
-        loc_scores.append(float(filt.max()))
-        loc_pts.append(localization_candidates(filt))
-    level = int(np.argmax(np.asarray(scores, dtype=np.float32)))      # first max on ties, like torch/np argmax
+    level, masks, scores = segment_levels(rel, proto, mask_thresh)
+    ious = [mask_iou(pred, gt.mask, proto.iou_dtype) for pred in masks]
+    filt = [proto.box_filter(r) for r in rel]  # fresh, unmixed maps
+    loc_scores = [float(f.max()) for f in filt]
     loc_level = int(np.argmax(np.asarray(loc_scores, dtype=np.float32)))
+    loc_pts = localization_candidates(filt[loc_level])
     if not matched:
         empty = np.zeros_like(masks[level])
         return Query2DResult(category=gt.category, iou=0.0, level=level, hit=False, loc_level=loc_level,
                              ious=tuple(0.0 for _ in ious), level_scores=tuple(scores), loc_scores=tuple(loc_scores),
                              loc_points=np.zeros((0, 2), np.int64), pred_mask=empty)
     return Query2DResult(category=gt.category, iou=ious[level], level=level,
-                         hit=candidates_hit(loc_pts[loc_level], gt.boxes), loc_level=loc_level,
+                         hit=candidates_hit(loc_pts, gt.boxes), loc_level=loc_level,
                          ious=tuple(ious), level_scores=tuple(scores), loc_scores=tuple(loc_scores),
-                         loc_points=loc_pts[loc_level], pred_mask=masks[level])
+                         loc_points=loc_pts, pred_mask=masks[level])
 
 
 def evaluate_frame_2d(relevancy: np.ndarray | torch.Tensor, frame: FrameLabels,
-                      protocol: Protocol2D = "langsplat", mask_thresh: float = MASK_THRESH) -> list[Query2DResult]:
+                      protocol: Protocol2DName | Protocol2D = "langsplat",
+                      mask_thresh: float = MASK_THRESH) -> list[Query2DResult]:
     """All queries of a frame. relevancy [L, Q, H, W] (get_max_across layout), Q in frame.categories order."""
     rel = _as_f32(relevancy)
     if rel.ndim != 4 or rel.shape[1] != len(frame.categories):

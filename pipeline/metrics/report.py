@@ -6,7 +6,6 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -22,8 +21,8 @@ from pipeline.scene.labels import CategoryGT, sanitize_category
 class MetricsConfig:
     """`metrics` namespace."""
 
-    protocol: Literal["langsplat", "langsplatv2"] = "langsplat"
-    mask_thresh: float = 0.4
+    protocol: lerf2d.Protocol2DName = "langsplat"  # a name in lerf2d.PROTOCOLS
+    mask_thresh: float = lerf2d.MASK_THRESH
     pictures: bool = True
 
     def validate(self) -> None:

@@ -13,20 +13,25 @@ feature follows from the attention weights alone:
     |L_hat|^2 = A G A^T,  G = V V^T  ([Nc, Nc])
 
 so relevancy never materialises a 512-D map. `CodebookAttention.forward` is the direct (reference) path.
+
+`stage2.decoder` names an entry of DECODERS: a module class that says how stage 2 builds and optimises it
+(`for_stage2`, `param_groups`) and how it is stored (`shape`, `from_state`; see DecoderState). A new decoder is one
+more class and entry here.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-DecoderKind = Literal["attention", "mlp"]
+from pipeline.core.params import choices
 
 
 def random_codebook(n_codes: int, dim: int, seed: int) -> np.ndarray:
@@ -56,7 +61,7 @@ def attention_entropy(attn: Tensor, eps: float = 1e-12) -> Tensor:
 class CodebookAttention(nn.Module):
     """L_hat = softmax(Q(m) K(S)^T / sqrt(d_h)) V(S). forward(m [..., d]) -> (L_hat [..., D], A [..., Nc])."""
 
-    kind: DecoderKind = "attention"
+    kind: ClassVar[str] = "attention"
 
     def __init__(self, d: int, D: int, n_codes: int, d_h: int = 128, codebook_init: np.ndarray | None = None,
                  seed: int = 0):
@@ -119,11 +124,28 @@ class CodebookAttention(nn.Module):
         a = self.attention(m)                                                     # [..., Nc]
         return a @ self.values(), a                                               # [..., D], [..., Nc]
 
+    @classmethod
+    def for_stage2(cls, cfg: Any, d: int, D: int, codebook: np.ndarray, seed: int) -> "CodebookAttention":
+        """The k-means codebook as S (or, codebook_init: random, seeded random rows of its size)."""
+        init = codebook if cfg.codebook_init == "kmeans" else random_codebook(codebook.shape[0], D, seed)
+        return cls(d, D, codebook.shape[0], cfg.d_h, codebook_init=init, seed=seed)
+
+    def param_groups(self, cfg: Any) -> list[dict]:
+        return [{"params": [*self.q.parameters(), *self.k.parameters()], "lr": cfg.lr},
+                {"params": [self.codebook], "lr": cfg.lr_codebook}]
+
+    def shape(self) -> dict[str, int]:
+        return {"n_codes": self.n_codes, "d_h": self.d_h}
+
+    @classmethod
+    def from_state(cls, st: "DecoderState") -> "CodebookAttention":
+        return cls(st.d, st.D, st.n_codes, st.d_h, codebook_init=st.arrays["codebook"])
+
 
 class MLPDecoder(nn.Module):
     """3-layer MLP d -> hidden -> hidden -> D ("w/o attention" ablation). forward(m) -> (L_hat [..., D], None)."""
 
-    kind: DecoderKind = "mlp"
+    kind: ClassVar[str] = "mlp"
 
     def __init__(self, d: int, D: int, hidden: int = 256, seed: int = 0):
         super().__init__()
@@ -138,41 +160,88 @@ class MLPDecoder(nn.Module):
         h = F.relu(self.l2(h))                                                    # [..., hidden]
         return self.l3(h), None                                                   # [..., D]
 
+    @classmethod
+    def for_stage2(cls, cfg: Any, d: int, D: int, codebook: np.ndarray, seed: int) -> "MLPDecoder":
+        return cls(d, D, cfg.mlp_hidden, seed=seed)
 
-Decoder = CodebookAttention | MLPDecoder
+    def param_groups(self, cfg: Any) -> list[dict]:
+        return [{"params": list(self.parameters()), "lr": cfg.lr}]
+
+    def shape(self) -> dict[str, int]:
+        return {"hidden": self.hidden}
+
+    @classmethod
+    def from_state(cls, st: "DecoderState") -> "MLPDecoder":
+        return cls(st.d, st.D, st.hidden)
+
+
+class Decoder(Protocol):
+    """What every entry of DECODERS is: an nn.Module m [..., d] -> (L_hat [..., D], A [..., Nc] or None)."""
+
+    kind: ClassVar[str]
+    d: int
+    D: int
+
+    def __call__(self, m: Tensor) -> tuple[Tensor, Tensor | None]: ...
+
+    @classmethod
+    def for_stage2(cls, cfg: Any, d: int, D: int, codebook: np.ndarray, seed: int) -> "Decoder":
+        """Built for training from the stage-2 settings (pipeline.train.stage2.Stage2Config) and codebook [Nc, D]."""
+        ...
+
+    def param_groups(self, cfg: Any) -> list[dict]:
+        """Adam's parameter groups, with their learning rates from the stage-2 settings."""
+        ...
+
+    def shape(self) -> dict[str, int]:
+        """Its sizes among DecoderState's fields (the others stay 0)."""
+        ...
+
+    @classmethod
+    def from_state(cls, st: "DecoderState") -> "Decoder":
+        """An untrained module of the stored sizes (DecoderState.to_module loads the weights)."""
+        ...
+
+
+DECODERS: dict[str, type[Decoder]] = {c.kind: c for c in (CodebookAttention, MLPDecoder)}
+DecoderName = choices(DECODERS)  # the `stage2.decoder` setting
 
 
 @dataclass(frozen=True)
 class DecoderState:
-    """A trained decoder as plain arrays (what stage 2 stores and the query stage rebuilds from).
+    """A trained decoder as plain arrays (what stage 2 stores and the query stage rebuilds from); the one place
+    its fields are named: stage2.zarr's attrs["decoders"][level] is `meta()`, its decoder.<level>.* arrays `arrays`.
 
     `arrays` is the module's state_dict as float32 numpy: attention: codebook [Nc, D], q.weight [d_h, d], q.bias
     [d_h], k.weight [d_h, D], k.bias [d_h]; mlp: l{1,2,3}.{weight,bias}.
     """
 
-    kind: DecoderKind
+    kind: str             # a name in DECODERS
     d: int
     D: int
-    n_codes: int          # codebook size (attention); 0 for mlp
-    d_h: int              # attention hidden dim; 0 for mlp
-    hidden: int           # mlp hidden width; 0 for attention
-    arrays: dict[str, np.ndarray]
+    n_codes: int = 0      # codebook size (attention); 0 for mlp
+    d_h: int = 0          # attention hidden dim; 0 for mlp
+    hidden: int = 0       # mlp hidden width; 0 for attention
+    arrays: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     @staticmethod
     def from_module(module: Decoder) -> "DecoderState":
         arrays = {k: v.detach().to("cpu", torch.float32).numpy().copy() for k, v in module.state_dict().items()}
-        if isinstance(module, CodebookAttention):
-            return DecoderState("attention", module.d, module.D, module.n_codes, module.d_h, 0, arrays)
-        return DecoderState("mlp", module.d, module.D, 0, 0, module.hidden, arrays)
+        return DecoderState(module.kind, module.d, module.D, arrays=arrays, **module.shape())
+
+    def meta(self) -> dict[str, Any]:
+        """Every field but the arrays, in field order (JSON: the store's attrs)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "arrays"}
+
+    @staticmethod
+    def from_meta(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> "DecoderState":
+        names = [f.name for f in fields(DecoderState) if f.name != "arrays"]
+        return DecoderState(**{k: meta[k] for k in names if k in meta}, arrays=arrays)
 
     def to_module(self, device: str | torch.device = "cpu") -> Decoder:
-        mod: Decoder
-        if self.kind == "attention":
-            mod = CodebookAttention(self.d, self.D, self.n_codes, self.d_h, codebook_init=self.arrays["codebook"])
-        elif self.kind == "mlp":
-            mod = MLPDecoder(self.d, self.D, self.hidden)
-        else:
-            raise ValueError(f"unknown decoder kind {self.kind!r}")
+        if self.kind not in DECODERS:
+            raise ValueError(f"unknown decoder kind {self.kind!r} (known: {', '.join(DECODERS)})")
+        mod = DECODERS[self.kind].from_state(self)
         mod.load_state_dict({k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in self.arrays.items()})
         return mod.to(device).eval()
 

@@ -55,11 +55,12 @@ def load_stage1(path, device) -> Stage1Model:
 
 
 def decoder_states_to_arrays(states: dict[str, DecoderState]) -> tuple[dict[str, np.ndarray], dict]:
+    """-> (stage2.zarr's decoder.<level>.<name> arrays, its attrs["decoders"]); `load_decoders` reads them back."""
     arrays, meta = {}, {}
     for lv, st in states.items():
         for k, a in st.arrays.items():
             arrays[f"decoder.{lv}.{k}"] = np.asarray(a, np.float32)
-        meta[lv] = {"kind": st.kind, "d": st.d, "D": st.D, "n_codes": st.n_codes, "d_h": st.d_h, "hidden": st.hidden}
+        meta[lv] = st.meta()
     return arrays, meta
 
 
@@ -69,8 +70,6 @@ def load_decoders(path, device) -> tuple[list[str], list[torch.nn.Module], objec
     levels = list(s.attrs["levels"])
     mods = []
     for lv in levels:
-        m = s.attrs["decoders"][lv]
-        arrays = s.prefixed(f"decoder.{lv}.")
-        st = DecoderState(m["kind"], m["d"], m["D"], m["n_codes"], m["d_h"], m["hidden"], arrays)
+        st = DecoderState.from_meta(s.attrs["decoders"][lv], s.prefixed(f"decoder.{lv}."))
         mods.append(st.to_module(device))
     return levels, mods, s

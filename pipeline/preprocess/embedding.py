@@ -1,29 +1,39 @@
 """One 512-D language feature per mask (OpenCLIP crops or the oracle), batched across masks and views, resumable.
 
 `make_text_encoder` is the one place a text query gets embedded, so queries and mask features always come from
-the same model (the oracle's name embedding, or the same OpenCLIP checkpoint).
+the same model (the oracle's name embedding, or the same OpenCLIP checkpoint). `embed.backend` names an entry of
+EMBED_BACKENDS, which says how to build its text encoder and mask embedder, which scene files it reads and what the
+pre-flight checks for it; a new backend is one entry there (and its module under encoders/).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any
 
 import numpy as np
 
 from pipeline.core.errors import InputError, ParamError
+from pipeline.core.params import choices
 from pipeline.core.progress import Progress, log
 from pipeline.core.resume import ItemCheckpoints
 from pipeline.preprocess import maskpack
-from pipeline.preprocess.encoders.base import LevelMasks
+from pipeline.preprocess.encoders.base import (
+    BatchMaskEmbedder,
+    LevelMasks,
+    MaskEmbedder,
+    ObjectEmbedder,
+    TextEncoder,
+)
 
 
 @dataclass(frozen=True)
 class EmbedConfig:
     """`embed` namespace."""
 
-    backend: Literal["open_clip", "oracle"] = "open_clip"
+    backend: EmbedBackendName = "open_clip"  # a name in EMBED_BACKENDS
     model: str = "ViT-B-16"
     pretrained: str = "laion2b_s34b_b88k"  # a tag in the local open_clip/HF cache, or a checkpoint file path
     batch_size: int = 256
@@ -37,31 +47,78 @@ class EmbedConfig:
             raise ParamError("oracle_noise: must be >= 0")
 
 
-def make_text_encoder(cfg: EmbedConfig, seed: int, device):
-    if cfg.backend == "oracle":
-        from pipeline.preprocess.encoders.oracle import OracleText
+@dataclass(frozen=True)
+class EmbedBackend:
+    """What one `embed.backend` is to the pipeline."""
 
-        return OracleText(dim=cfg.oracle_dim, seed=seed)
+    text: Callable[[EmbedConfig, int, Any], TextEncoder]              # (cfg, seed, device) -> the query encoder
+    masks: Callable[[EmbedConfig, Path, int, Any], MaskEmbedder]      # (cfg, scene dir, seed, device)
+    inputs: Callable[[EmbedConfig, Path], list[Path]]                 # scene files it reads (the resume key)
+    check: Callable[[EmbedConfig, Path], str]  # pre-flight: the report's detail line, or an InputError
+    # its text encoder embeds the scene's object names exactly as its mask features: the query stage can score
+    # the perfect-feature ceiling (pipeline/query/ceiling.py) on scenes with oracle/ ground truth
+    ceiling: bool = False
+
+
+def _clip_text(cfg: EmbedConfig, seed: int, device) -> TextEncoder:
     from pipeline.preprocess.encoders.clip import OpenClipEncoder
 
     return OpenClipEncoder(cfg.model, cfg.pretrained, device=device, batch_size=cfg.batch_size)
 
 
-def make_mask_embedder(cfg: EmbedConfig, scene_dir: Path, seed: int, device):
-    if cfg.backend == "oracle":
-        from pipeline.preprocess.encoders.oracle import OracleImage, OracleText
+def _clip_check(cfg: EmbedConfig, scene_dir: Path) -> str:
+    from pipeline.preprocess.encoders.clip import resolve_pretrained
 
-        path = scene_dir / "oracle" / "objects.json"
-        if not path.is_file():
-            raise InputError(f"{path}: not found (the oracle embed backend needs the scene's object names)")
-        return OracleImage(path, text=OracleText(dim=cfg.oracle_dim, seed=seed), noise_std=cfg.oracle_noise,
-                           seed=seed)
-    return make_text_encoder(cfg, seed, device)
+    path, _ = resolve_pretrained(cfg.model, cfg.pretrained)
+    return f"embed.backend open_clip: {cfg.model} weights {path}"
+
+
+def _oracle_objects(scene_dir: Path) -> Path:
+    path = scene_dir / "oracle" / "objects.json"
+    if not path.is_file():  # the words of pipeline.scene.lerf.read_objects (what the query stage reads)
+        raise InputError(f"{path}: not found (the oracle backends need oracle/objects.json)")
+    return path
+
+
+def _oracle_text(cfg: EmbedConfig, seed: int, device) -> TextEncoder:
+    from pipeline.preprocess.encoders.oracle import OracleText
+
+    return OracleText(dim=cfg.oracle_dim, seed=seed)
+
+
+def _oracle_masks(cfg: EmbedConfig, scene_dir: Path, seed: int, device) -> MaskEmbedder:
+    from pipeline.preprocess.encoders.oracle import OracleImage
+
+    return OracleImage(_oracle_objects(scene_dir), text=_oracle_text(cfg, seed, device), noise_std=cfg.oracle_noise,
+                       seed=seed)
+
+
+def _oracle_check(cfg: EmbedConfig, scene_dir: Path) -> str:
+    from pipeline.preprocess.encoders.oracle import load_objects
+
+    return f"embed.backend oracle: {len(load_objects(_oracle_objects(scene_dir)))} objects in oracle/objects.json"
+
+
+EMBED_BACKENDS: dict[str, EmbedBackend] = {
+    "open_clip": EmbedBackend(_clip_text, lambda cfg, scene_dir, seed, device: _clip_text(cfg, seed, device),
+                              lambda cfg, scene_dir: [], _clip_check),
+    "oracle": EmbedBackend(_oracle_text, _oracle_masks, lambda cfg, scene_dir: [scene_dir / "oracle" / "objects.json"],
+                           _oracle_check, ceiling=True),
+}
+EmbedBackendName = choices(EMBED_BACKENDS)
+
+
+def make_text_encoder(cfg: EmbedConfig, seed: int, device) -> TextEncoder:
+    return EMBED_BACKENDS[cfg.backend].text(cfg, seed, device)
+
+
+def make_mask_embedder(cfg: EmbedConfig, scene_dir: Path, seed: int, device) -> MaskEmbedder:
+    return EMBED_BACKENDS[cfg.backend].masks(cfg, scene_dir, seed, device)
 
 
 def embedder_inputs(cfg: EmbedConfig, scene_dir: Path) -> list[Path]:
     """Scene files the backend reads besides the stores (part of the resume key): the oracle's object names."""
-    return [scene_dir / "oracle" / "objects.json"] if cfg.backend == "oracle" else []
+    return EMBED_BACKENDS[cfg.backend].inputs(cfg, scene_dir)
 
 
 def view_levels(masks_store, v: int, hw: tuple[int, int]) -> list[LevelMasks]:
@@ -96,14 +153,15 @@ def view_object_ids(objects: np.ndarray, offsets: np.ndarray, counts: np.ndarray
 def embed_views(images, masks_store, embedder, ckpt: ItemCheckpoints, dim: int) -> tuple[np.ndarray, int]:
     """Features [M, dim] in masks.zarr row order; views already checkpointed are not embedded again.
 
-    An embedder with `embed_objects` (the oracle) gets each view's object ids straight from masks.zarr: decoding
-    the image and unpacking full [H,W] masks it never looks at took most of the stage's time."""
+    An ObjectEmbedder (the oracle) gets each view's object ids straight from masks.zarr: decoding the image and
+    unpacking full [H,W] masks it never looks at took most of the stage's time. A BatchMaskEmbedder (CLIP) gets
+    all levels of a view at once, so their crops share full batches."""
     V, hw = images.shape[0], tuple(images.shape[1:3])
     done = 0
     if ckpt.resumed:
         log(f"[embed] resuming: {ckpt.resumed}/{V} views already done")
     todo = [v for v in range(V) if not ckpt.done(v)]
-    oracle = hasattr(embedder, "embed_objects")  # the oracle reads object ids and the view index, nothing else
+    oracle = isinstance(embedder, ObjectEmbedder)  # reads object ids and the view index, nothing else
     if oracle:
         if "object" not in masks_store:
             raise InputError(f"{masks_store.path}: field 'object' is missing (the oracle embed backend needs "
@@ -118,7 +176,7 @@ def embed_views(images, masks_store, embedder, ckpt: ItemCheckpoints, dim: int) 
             else:
                 img = np.asarray(images[v])
                 levels = view_levels(masks_store, v, hw)
-                if hasattr(embedder, "embed_many"):  # crops of all levels share full batches
+                if isinstance(embedder, BatchMaskEmbedder):  # crops of all levels share full batches
                     feats = list(embedder.embed_many((img, lm) for lm in levels))
                 else:
                     feats = [embedder.embed_masks(img, lm, v) for lm in levels]

@@ -1,18 +1,24 @@
-"""Segment every view at every level (SAM or oracle), resumably, and assemble the masks.zarr fields."""
+"""Segment every view at every level (SAM or oracle), resumably, and assemble the masks.zarr fields.
+
+`segment.backend` names an entry of SEGMENT_BACKENDS, which says how to build that segmenter, which scene files it
+reads and what the pre-flight checks for it; a new backend is one entry there (and its module under encoders/).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any
 
 import numpy as np
 
-from pipeline.core.errors import ParamError
+from pipeline.core.errors import InputError, ParamError
+from pipeline.core.params import choices
 from pipeline.core.progress import Progress, log
 from pipeline.core.resume import ItemCheckpoints
 from pipeline.preprocess import maskpack
-from pipeline.preprocess.encoders.base import LEVELS, ViewMasks, segmap
+from pipeline.preprocess.encoders.base import LEVELS, Segmenter, ViewMasks, segmap
 from pipeline.preprocess.encoders.sam import SamSettings
 
 
@@ -20,7 +26,7 @@ from pipeline.preprocess.encoders.sam import SamSettings
 class SegmentConfig:
     """`segment` namespace: backend, the levels to produce, and LangSplat's SAM settings."""
 
-    backend: Literal["sam", "oracle"] = "sam"
+    backend: SegmentBackendName = "sam"  # a name in SEGMENT_BACKENDS
     levels: tuple[str, ...] = LEVELS
     sam: SamSettings = field(default_factory=SamSettings)
 
@@ -30,19 +36,74 @@ class SegmentConfig:
             raise ParamError(f"levels: {list(self.levels)} must be distinct names from {list(LEVELS)}")
 
 
-def make_segmenter(cfg: SegmentConfig, scene_dir: Path, device):
-    if cfg.backend == "oracle":
-        from pipeline.preprocess.encoders.oracle import OracleSegmenter
+@dataclass(frozen=True)
+class SegmentBackend:
+    """What one `segment.backend` is to the pipeline."""
 
-        return OracleSegmenter(scene_dir / "oracle" / "masks", levels=cfg.levels)
+    make: Callable[[SegmentConfig, Path, Any], Segmenter]  # (cfg, scene dir, device) -> the segmenter
+    inputs: Callable[[SegmentConfig, Path], list[Path]]    # scene files it reads besides views.zarr (resume key)
+    # pre-flight: (cfg, scene dir, view names or None where import has not listed them yet) -> the report's detail
+    # line, or an InputError saying what is missing
+    check: Callable[[SegmentConfig, Path, list[str] | None], str]
+    object_ids: bool = False  # its masks carry object ids (masks.zarr's optional `object` field)
+
+
+def _sam_make(cfg: SegmentConfig, scene_dir: Path, device) -> Segmenter:
     from pipeline.preprocess.encoders.sam import SamSegmenter
 
     return SamSegmenter(replace(cfg.sam, levels=cfg.levels), device=device)
 
 
+def _sam_check(cfg: SegmentConfig, scene_dir: Path, names: list[str] | None) -> str:
+    ckpt = Path(cfg.sam.checkpoint) if cfg.sam.checkpoint else None
+    if ckpt is None or not ckpt.is_file():
+        from pipeline.preprocess.encoders.sam import SAM_CHECKPOINTS, SAM_URL
+
+        want = SAM_CHECKPOINTS.get(cfg.sam.model_type, "the SAM checkpoint")
+        where = f"SAM checkpoint {ckpt} not found: place {want} ({SAM_URL}{want}) there" if ckpt else (
+            f"no SAM checkpoint given: set segment.sam.checkpoint to {want} ({SAM_URL}{want})")
+        raise InputError(f"{where}, or use a profile with segment.backend: oracle (own_oracle)")
+    return f"segment.backend sam: {cfg.sam.model_type} checkpoint {ckpt}"
+
+
+def _oracle_masks(scene_dir: Path) -> Path:
+    return scene_dir / "oracle" / "masks"
+
+
+def _oracle_make(cfg: SegmentConfig, scene_dir: Path, device) -> Segmenter:
+    from pipeline.preprocess.encoders.oracle import OracleSegmenter
+
+    return OracleSegmenter(_oracle_masks(scene_dir), levels=cfg.levels)
+
+
+def _oracle_check(cfg: SegmentConfig, scene_dir: Path, names: list[str] | None) -> str:
+    d = _oracle_masks(scene_dir)
+    if names is None:
+        if not d.is_dir():
+            raise InputError(f"{d}: not found (segment.backend: oracle)")
+        return f"segment.backend oracle: {d}"
+    missing = [n for n in names if not (d / f"{Path(n).stem}.png").is_file()]
+    if not d.is_dir() or missing:
+        raise InputError(f"{d / (Path(missing[0]).stem + '.png') if missing else d}: oracle mask missing "
+                         f"(segment.backend: oracle needs oracle/masks/<stem>.png per view)")
+    return f"segment.backend oracle: {len(names)} masks in {d}"
+
+
+SEGMENT_BACKENDS: dict[str, SegmentBackend] = {
+    "sam": SegmentBackend(_sam_make, lambda cfg, scene_dir: [], _sam_check),
+    "oracle": SegmentBackend(_oracle_make, lambda cfg, scene_dir: [_oracle_masks(scene_dir)], _oracle_check,
+                             object_ids=True),
+}
+SegmentBackendName = choices(SEGMENT_BACKENDS)
+
+
+def make_segmenter(cfg: SegmentConfig, scene_dir: Path, device) -> Segmenter:
+    return SEGMENT_BACKENDS[cfg.backend].make(cfg, scene_dir, device)
+
+
 def segmenter_inputs(cfg: SegmentConfig, scene_dir: Path) -> list[Path]:
     """Scene files the backend reads besides views.zarr (part of the resume key): the oracle's id maps."""
-    return [scene_dir / "oracle" / "masks"] if cfg.backend == "oracle" else []
+    return SEGMENT_BACKENDS[cfg.backend].inputs(cfg, scene_dir)
 
 
 def _view_record(vm: ViewMasks, levels: tuple[str, ...], hw: tuple[int, int]) -> dict[str, np.ndarray]:

@@ -23,6 +23,7 @@ from pipeline.metrics.classes import ClassList
 from pipeline.query.ceiling import category_ids, oracle_labels, perfect_relevancy
 from pipeline.query.relevancy import NEGATIVES
 from pipeline.query.scores import (
+    Selection3D,
     Selection3DConfig,
     classify_gaussians,
     gaussian_relevancy,
@@ -185,11 +186,33 @@ class SceneQuerier:
         return (img[0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
 
 
+@dataclass
+class ViewAnswer:
+    """Texts asked at one view: what `query` (every eval frame) and `ask` (one text) both compute."""
+
+    pos: torch.Tensor        # [Q, D] unit text embeddings
+    relevancy: torch.Tensor  # float32 [L, Q, H, W] 2D relevancy per level
+    selection: Selection3D   # the 3D answer (selected Gaussians, level, no-match rule)
+    pred3d: torch.Tensor     # bool [Q, H, W] the selection rendered: alpha > alpha_thresh
+
+
+@torch.no_grad()
+def answer_view(sq: SceneQuerier, texts: list[str], Kv: torch.Tensor, vm: torch.Tensor, W: int, H: int
+                ) -> ViewAnswer:
+    """2D relevancy per level and the 3D selection rendered to a mask, of `texts` at one view (Kv [1, 3, 3],
+    vm [1, 4, 4])."""
+    pos = sq.encode(texts)  # [Q, D]
+    rel2d = sq.maps(pos, Kv, vm, W, H)  # [L, Q, H, W]
+    sel = sq.select(pos)
+    pred = torch.stack([sq.mask(sel.selected[q], Kv, vm, W, H) for q in range(len(texts))])  # [Q, H, W]
+    return ViewAnswer(pos, rel2d, sel, pred)
+
+
 @torch.no_grad()
 def answer_frames(sq: SceneQuerier, frames: list[EvalFrame], K: np.ndarray, w2c: np.ndarray,
                   view_hw: tuple[int, int], ceiling: Ceiling | None = None) -> list[FrameAnswer]:
-    """2D relevancy (per level) and the 3D selection rendered to a mask, for every (frame, category); with
-    `ceiling`, the same protocol on perfect features beside them."""
+    """`answer_view` of every eval frame's categories, at the label's resolution; with `ceiling`, the same
+    protocol on perfect features beside them."""
     cfg, device = sq.cfg, sq.device
     out = []
     with Progress(len(frames), "query frames", unit="frames") as prog:
@@ -198,14 +221,12 @@ def answer_frames(sq: SceneQuerier, frames: list[EvalFrame], K: np.ndarray, w2c:
             Kv = torch.as_tensor(scale_K(K[fr.view], W / view_hw[1], H / view_hw[0]), device=device)[None]
             vm = torch.as_tensor(w2c[fr.view], device=device)[None]
             cats = [c.category for c in fr.labels.categories]
-            pos = sq.encode(cats)  # [Q, D]
-            rel2d = sq.maps(pos, Kv, vm, W, H)  # [L, Q, H, W]
-            sel = sq.select(pos)
-            pred = torch.stack([sq.mask(sel.selected[q], Kv, vm, W, H) for q in range(len(cats))])
+            a = answer_view(sq, cats, Kv, vm, W, H)
+            sel = a.selection
             ceil_rel = ceil_pred = None
             if ceiling is not None:
                 fi = len(out)
-                ceil_rel = perfect_relevancy(ceiling.id_maps[fi], ceiling.objects, ceiling.text, pos, sq.neg,
+                ceil_rel = perfect_relevancy(ceiling.id_maps[fi], ceiling.objects, ceiling.text, a.pos, sq.neg,
                                              cfg.temperature)[:, None].cpu().numpy()  # [Q, 1, H, W]
                 lab = ceiling.labels.to(device)
                 ceil_pred = np.stack([sq.mask(torch.isin(lab, torch.as_tensor(
@@ -213,8 +234,8 @@ def answer_frames(sq: SceneQuerier, frames: list[EvalFrame], K: np.ndarray, w2c:
                     for c in cats])  # [Q, H, W]
             out.append(FrameAnswer(
                 rgb=sq.rgb(Kv, vm, W, H), categories=cats,
-                relevancy=rel2d.permute(1, 0, 2, 3).cpu().numpy().astype(np.float32),
-                gt=np.stack([c.mask for c in fr.labels.categories]).astype(bool), pred3d=pred.cpu().numpy(),
+                relevancy=a.relevancy.permute(1, 0, 2, 3).cpu().numpy().astype(np.float32),
+                gt=np.stack([c.mask for c in fr.labels.categories]).astype(bool), pred3d=a.pred3d.cpu().numpy(),
                 n_selected=sel.selected.sum(1).cpu().numpy().astype(np.int32),
                 level3d=sel.level.cpu().numpy().astype(np.int32),
                 max_rel3d=sel.max_relevancy.cpu().numpy().astype(np.float32),

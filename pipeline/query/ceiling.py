@@ -39,13 +39,13 @@ def category_ids(objects: Mapping[int, str], category: str) -> list[int]:
 
 
 def perfect_relevancy(id_map: np.ndarray, objects: Mapping[int, str], text, pos: Tensor, neg: Tensor,
-                      temperature: float) -> Tensor:
+                      temperature: float, formula: str = "lerf") -> Tensor:
     """2D relevancy [Q, H, W] float32 of the oracle image features of an id map (uint16 [H, W], 0 = no object)."""
     ids = np.asarray(id_map).astype(np.int64)
     uniq, inv = np.unique(ids, return_inverse=True)  # [U], [H*W]
     names = [objects.get(int(i)) if i != 0 else None for i in uniq.tolist()]
     feats = torch.as_tensor(text.encode_image_names(names), device=pos.device)  # [U, D]
-    rel = relevancy(feats, pos.float(), neg.float(), temperature)  # [U, Q]
+    rel = relevancy(feats, pos.float(), neg.float(), temperature, formula=formula)  # [U, Q]
     inv_t = torch.as_tensor(inv.reshape(-1), device=pos.device)
     return rel[inv_t].T.reshape(pos.shape[0], *ids.shape).contiguous()  # [Q, H, W]
 

@@ -4,12 +4,19 @@ rel_q = min_j exp(t*s_q) / (exp(t*s_q) + exp(t*s_j)),   s = feats . text   (Lang
 reference/langsplat_protocol.md §2). The fast path uses exp(a)/(exp(a)+exp(b)) = sigmoid(a-b) and, since sigmoid is
 increasing, min_j sigmoid(t*(s_q - s_j)) = sigmoid(t*(s_q - max_j s_j)): O(Q+J) per feature instead of O(Q*J), and no
 exp() that can overflow for non-unit features. `relevancy_reference` is the formula written out, for the tests.
+
+Every caller (2D maps and 3D selection, fast and direct paths, the ceiling) goes through `relevancy(...,
+formula=)`, which looks the formula up in RELEVANCY: another formula is one more entry there.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
+
+from pipeline.core.params import choices
 
 NEGATIVES: tuple[str, ...] = ("object", "things", "stuff", "texture")
 
@@ -29,14 +36,10 @@ def _compute_dtype(feats: Tensor) -> torch.dtype:
     return feats.dtype if feats.dtype == torch.float64 else torch.float32
 
 
-def relevancy(feats: Tensor, pos: Tensor, neg: Tensor, temperature: float = 10.0,
-              chunk_size: int = 1 << 18) -> Tensor:
-    """Relevancy of every feature row for every positive text. feats [..., D], pos [Q, D], neg [J, D] -> [..., Q].
-
-    Features are used as given (the caller normalises when its protocol says so). Rows are processed `chunk_size`
-    at a time so a full-resolution [H, W, 512] map never materialises a [H*W, Q, J] tensor.
-    """
-    _check(feats, pos, neg)
+def lerf_relevancy(feats: Tensor, pos: Tensor, neg: Tensor, temperature: float = 10.0,
+                   chunk_size: int = 1 << 18) -> Tensor:
+    """LERF's formula (module docstring), rows `chunk_size` at a time so a full-resolution [H, W, 512] map never
+    materialises a [H*W, Q, J] tensor. feats [..., D], pos [Q, D], neg [J, D] (checked) -> [..., Q]."""
     dt = _compute_dtype(feats)
     lead = feats.shape[:-1]
     flat = feats.reshape(-1, feats.shape[-1])                                     # [N, D]
@@ -50,6 +53,24 @@ def relevancy(feats: Tensor, pos: Tensor, neg: Tensor, temperature: float = 10.0
         s_neg_max = (f @ n.T).amax(dim=-1, keepdim=True)                          # [n, 1] hardest negative
         out[a:a + step] = torch.sigmoid(temperature * (s_pos - s_neg_max))
     return out.reshape(*lead, p.shape[0])                                         # [..., Q]
+
+
+# name -> (feats [..., D], pos [Q, D], neg [J, D], temperature, chunk_size) -> [..., Q]; a formula may read the
+# features only through their dot products with the texts (the fast path hands it those scores, see
+# pipeline.query.scores.relevancy_from_scores)
+RELEVANCY: dict[str, Callable[[Tensor, Tensor, Tensor, float, int], Tensor]] = {"lerf": lerf_relevancy}
+RelevancyName = choices(RELEVANCY)
+
+
+def relevancy(feats: Tensor, pos: Tensor, neg: Tensor, temperature: float = 10.0,
+              chunk_size: int = 1 << 18, *, formula: RelevancyName = "lerf") -> Tensor:
+    """Relevancy of every feature row for every positive text. feats [..., D], pos [Q, D], neg [J, D] -> [..., Q].
+
+    Features are used as given (the caller normalises when its protocol says so)."""
+    if formula not in RELEVANCY:
+        raise ValueError(f"unknown relevancy formula {formula!r}; expected one of {tuple(RELEVANCY)}")
+    _check(feats, pos, neg)
+    return RELEVANCY[formula](feats, pos, neg, temperature, chunk_size)
 
 
 def relevancy_reference(feats: Tensor, pos: Tensor, neg: Tensor, temperature: float = 10.0) -> Tensor:

@@ -60,7 +60,8 @@ def text_scores(ld: Tensor, module: Decoder, text: Tensor, fast: bool = True, ch
     return _cat(parts).reshape(*ld.shape[:-1], text.shape[0])                       # [..., T]
 
 
-def relevancy_from_scores(s_pos: Tensor, s_neg: Tensor, temperature: float = 10.0) -> Tensor:
+def relevancy_from_scores(s_pos: Tensor, s_neg: Tensor, temperature: float = 10.0,
+                          formula: str = "lerf") -> Tensor:
     """LERF relevancy from precomputed text scores s_pos [..., Q], s_neg [..., J] -> [..., Q].
 
     Feeds the scores to pipeline.query.relevancy.relevancy as 'features' against one-hot 'texts' (a dot product with a
@@ -69,34 +70,36 @@ def relevancy_from_scores(s_pos: Tensor, s_neg: Tensor, temperature: float = 10.
     q, j = s_pos.shape[-1], s_neg.shape[-1]
     s = torch.cat([s_pos, s_neg], dim=-1).float()                                   # [..., Q+J]
     eye = torch.eye(q + j, device=s.device)                                         # [Q+J, Q+J]
-    return relevancy(s, eye[:q], eye[q:], temperature)
+    return relevancy(s, eye[:q], eye[q:], temperature, formula=formula)
 
 
-def _relevancy(x: Tensor, module: Decoder, pos: Tensor, neg: Tensor, temperature: float, fast: bool) -> Tensor:
+def _relevancy(x: Tensor, module: Decoder, pos: Tensor, neg: Tensor, temperature: float, fast: bool,
+               formula: str) -> Tensor:
     """x [..., d] -> [..., Q] float32."""
     if fast and isinstance(module, CodebookAttention):
         s = text_scores(x, module, torch.cat([pos, neg]), fast=True)               # [..., Q+J]
-        return relevancy_from_scores(s[..., :pos.shape[0]], s[..., pos.shape[0]:], temperature)
+        return relevancy_from_scores(s[..., :pos.shape[0]], s[..., pos.shape[0]:], temperature, formula)
     dev = x.device
     return relevancy(language_features(x, module, fast=False), pos.to(dev).float(), neg.to(dev).float(),
-                     temperature)
+                     temperature, formula=formula)
 
 
 def relevancy_maps(ld_levels: Tensor, modules: list[Decoder], pos_text: Tensor, neg_text: Tensor,
-                   temperature: float = 10.0, fast: bool = True) -> Tensor:
-    """2D: rendered LD maps ld_levels [L, H, W, d], one decoder per level -> relevancy [L, Q, H, W] float32."""
+                   temperature: float = 10.0, fast: bool = True, formula: str = "lerf") -> Tensor:
+    """2D: rendered LD maps ld_levels [L, H, W, d], one decoder per level -> relevancy [L, Q, H, W] float32.
+    formula: a name in pipeline.query.relevancy.RELEVANCY."""
     if ld_levels.shape[0] != len(modules):
         raise ValueError(f"{ld_levels.shape[0]} LD levels but {len(modules)} decoders")
-    return torch.stack([_relevancy(ld_levels[i], mod, pos_text, neg_text, temperature, fast).permute(2, 0, 1)
-                        for i, mod in enumerate(modules)])                          # [L, Q, H, W]
+    return torch.stack([_relevancy(ld_levels[i], mod, pos_text, neg_text, temperature, fast, formula)
+                        .permute(2, 0, 1) for i, mod in enumerate(modules)])       # [L, Q, H, W]
 
 
 def gaussian_relevancy(m_levels: Tensor, modules: list[Decoder], pos_text: Tensor, neg_text: Tensor,
-                       temperature: float = 10.0, fast: bool = True) -> Tensor:
+                       temperature: float = 10.0, fast: bool = True, formula: str = "lerf") -> Tensor:
     """3D: per-Gaussian LD features m_levels [L, N, d] -> per-Gaussian relevancy [L, N, Q] float32."""
     if m_levels.shape[0] != len(modules):
         raise ValueError(f"{m_levels.shape[0]} LD levels but {len(modules)} decoders")
-    return torch.stack([_relevancy(m_levels[i], mod, pos_text, neg_text, temperature, fast)
+    return torch.stack([_relevancy(m_levels[i], mod, pos_text, neg_text, temperature, fast, formula)
                         for i, mod in enumerate(modules)])                          # [L, N, Q]
 
 

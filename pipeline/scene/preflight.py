@@ -3,7 +3,8 @@
 A user's scene used to fail one stage at a time: a missing SAM checkpoint surfaced only when `segment` started,
 after import. This checks, one line each, what every stage will need: the layout, the camera models (pinhole,
 undistorted automatically, or refused), the label files (readable, naming imported views, of the views' aspect),
-and the masks/features backends (SAM and OpenCLIP checkpoints present, or the oracle files).
+and the masks/features backends (each backend's own check: SAM and OpenCLIP checkpoints present, or the oracle
+files; pipeline/preprocess/segmentation.py and embedding.py).
 """
 
 from __future__ import annotations
@@ -80,41 +81,11 @@ def _labels(scene_dir: Path, names: list[str], hw: tuple[int, int] | None) -> st
             + (f"; {skipped} skipped, named in the warnings above" if skipped else ""))
 
 
-def _masks(scene_dir: Path, seg, names: list[str]) -> str:
-    from pipeline.core.errors import InputError
-
-    if seg.backend == "oracle":
-        d = scene_dir / "oracle" / "masks"
-        missing = [n for n in names if not (d / f"{Path(n).stem}.png").is_file()]
-        if not d.is_dir() or missing:
-            raise InputError(f"{d / (Path(missing[0]).stem + '.png') if missing else d}: oracle mask missing "
-                             f"(segment.backend: oracle needs oracle/masks/<stem>.png per view)")
-        return f"segment.backend oracle: {len(names)} masks in {d}"
-    ckpt = Path(seg.sam.checkpoint) if seg.sam.checkpoint else None
-    if ckpt is None or not ckpt.is_file():
-        from pipeline.preprocess.encoders.sam import SAM_CHECKPOINTS, SAM_URL
-
-        want = SAM_CHECKPOINTS.get(seg.sam.model_type, "the SAM checkpoint")
-        where = f"SAM checkpoint {ckpt} not found: place {want} ({SAM_URL}{want}) there" if ckpt else (
-            f"no SAM checkpoint given: set segment.sam.checkpoint to {want} ({SAM_URL}{want})")
-        raise InputError(f"{where}, or use a profile with segment.backend: oracle (own_oracle)")
-    return f"segment.backend sam: {seg.sam.model_type} checkpoint {ckpt}"
-
-
-def _features(scene_dir: Path, emb) -> str:
-    if emb.backend == "oracle":
-        from pipeline.scene.lerf import read_objects
-
-        return f"embed.backend oracle: {len(read_objects(scene_dir))} objects in oracle/objects.json"
-    from pipeline.preprocess.encoders.clip import resolve_pretrained
-
-    path, _ = resolve_pretrained(emb.model, emb.pretrained)
-    return f"embed.backend open_clip: {emb.model} weights {path}"
-
-
 def preflight(scene_dir: Path, imp, seg, emb) -> list[Check]:
-    """Every check, one Check each; a failing check does not stop the later ones (all problems at once)."""
-    from pipeline.core.errors import InputError
+    """Every check, one Check each; a failing check does not stop the later ones (all problems at once).
+    seg, emb: the segment / embed settings (SegmentConfig, EmbedConfig)."""
+    from pipeline.preprocess.embedding import EMBED_BACKENDS
+    from pipeline.preprocess.segmentation import SEGMENT_BACKENDS
     from pipeline.scene.lerf import detect_kind
 
     if not scene_dir.is_dir():
@@ -123,7 +94,7 @@ def preflight(scene_dir: Path, imp, seg, emb) -> list[Check]:
     out = [Check("layout", kind.ok, f"{kind.detail} ({scene_dir})" if kind.ok else kind.detail)]
     if not kind.ok:
         return out
-    names: list[str] = []
+    names: list[str] | None = None  # the views, where known before import (not in a ScanNet layout)
     hw = None
     if kind.detail == "lerf":
         info: dict = {}
@@ -139,14 +110,6 @@ def preflight(scene_dir: Path, imp, seg, emb) -> list[Check]:
     else:
         out.append(Check("cameras", True, "ScanNet layout (pinhole intrinsics; checked by import)"))
 
-    def masks() -> str:
-        if kind.detail != "lerf" and seg.backend == "oracle":
-            d = scene_dir / "oracle" / "masks"
-            if not d.is_dir():
-                raise InputError(f"{d}: not found (segment.backend: oracle)")
-            return f"segment.backend oracle: {d}"
-        return _masks(scene_dir, seg, names)
-
-    out.append(_run("masks", masks))
-    out.append(_run("features", lambda: _features(scene_dir, emb)))
+    out.append(_run("masks", lambda: SEGMENT_BACKENDS[seg.backend].check(seg, scene_dir, names)))
+    out.append(_run("features", lambda: EMBED_BACKENDS[emb.backend].check(emb, scene_dir)))
     return out

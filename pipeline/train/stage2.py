@@ -36,12 +36,12 @@ from pipeline.core.atomic import save_torch_atomic
 from pipeline.core.errors import InputError, ParamError, TrainingError
 from pipeline.core.progress import Progress, log
 from pipeline.models.attention import (
+    DECODERS,
     CodebookAttention,
     Decoder,
+    DecoderName,
     DecoderState,
-    MLPDecoder,
     attention_entropy,
-    random_codebook,
 )
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.render.scene import gaussian_ld_features, render_ld, render_ld_levels
@@ -59,7 +59,7 @@ class Stage2Config:
     lambda_entropy: float = 0.001
     codebook_init: Literal["kmeans", "random"] = "kmeans"   # random: seeded unit-Gaussian rows, same size
     attention_init: Literal["centroids", "random"] = "centroids"  # Q/K start as nearest-centroid (see _centers)
-    decoder: Literal["attention", "mlp"] = "attention"      # mlp: the "w/o attention" ablation
+    decoder: DecoderName = "attention"                      # mlp: the "w/o attention" ablation (DECODERS)
     mlp_hidden: int = 256
     pool_per_view: int = 65536        # masked pixels kept per view in the training pool (PixelPoolBuilder)
     usage_pixels: int = 262144        # pool pixels scored at the end for the usage histogram / final cos
@@ -85,8 +85,8 @@ class Stage2Config:
             raise ParamError(f"codebook_init: expected 'kmeans' or 'random', got {self.codebook_init!r}")
         if self.attention_init not in ("centroids", "random"):
             raise ParamError(f"attention_init: expected 'centroids' or 'random', got {self.attention_init!r}")
-        if self.decoder not in ("attention", "mlp"):
-            raise ParamError(f"decoder: expected 'attention' or 'mlp', got {self.decoder!r}")
+        if self.decoder not in DECODERS:
+            raise ParamError(f"decoder: expected one of {', '.join(map(repr, DECODERS))}, got {self.decoder!r}")
         if self.ckpt_every % self.log_every:
             raise ParamError(f"ckpt_every: must be a multiple of log_every ({self.log_every}), got {self.ckpt_every}")
 
@@ -258,13 +258,6 @@ def config_hash(cfg: Stage2Config, level: Stage2Level, features: np.ndarray, cod
     return h.hexdigest()[:16]
 
 
-def _build(cfg: Stage2Config, d: int, D: int, codebook: np.ndarray, seed: int) -> Decoder:
-    if cfg.decoder == "mlp":
-        return MLPDecoder(d, D, cfg.mlp_hidden, seed=seed)
-    init = codebook if cfg.codebook_init == "kmeans" else random_codebook(codebook.shape[0], D, seed)
-    return CodebookAttention(d, D, codebook.shape[0], cfg.d_h, codebook_init=init, seed=seed)
-
-
 @torch.no_grad()
 def centroid_init(ld: Tensor, target: Tensor, codebook: Tensor, top: int = 16) -> tuple[Tensor, float]:
     """The LD centre of every codebook entry and the within-cluster variance per LD dimension, from the pool.
@@ -290,12 +283,7 @@ def centroid_init(ld: Tensor, target: Tensor, codebook: Tensor, top: int = 16) -
 
 def _optimizer(module: Decoder, cfg: Stage2Config, device: torch.device, capturable: bool = False
                ) -> torch.optim.Adam:
-    if isinstance(module, CodebookAttention):
-        groups = [{"params": [*module.q.parameters(), *module.k.parameters()], "lr": cfg.lr},
-                  {"params": [module.codebook], "lr": cfg.lr_codebook}]
-    else:
-        groups = [{"params": list(module.parameters()), "lr": cfg.lr}]
-    return torch.optim.Adam(groups, fused=device.type == "cuda", capturable=capturable)
+    return torch.optim.Adam(module.param_groups(cfg), fused=device.type == "cuda", capturable=capturable)
 
 
 class _Iteration:
@@ -399,7 +387,7 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
                  device: torch.device, ckpt_dir: Path | None, hashes: str) -> Stage2LevelResult:
     seed = cfg.seed + 1009 * li
     d, D = level.ld.shape[1], feats.shape[1]
-    module = _build(cfg, d, D, codebook, seed).to(device).train()
+    module = DECODERS[cfg.decoder].for_stage2(cfg, d, D, codebook, seed).to(device).train()
     ld = torch.from_numpy(level.ld).to(device)                                     # [P, d] fp16
     row = torch.from_numpy(level.row).to(device)                                   # [P] int32
     if isinstance(module, CodebookAttention) and cfg.attention_init == "centroids":

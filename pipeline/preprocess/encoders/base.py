@@ -5,6 +5,7 @@ Masks live on the CPU as numpy arrays (they cross the store boundary); encoders 
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -136,4 +137,22 @@ class MaskEmbedder(Protocol):
     dim: int
 
     def embed_masks(self, image: np.ndarray, level: LevelMasks, view_index: int) -> np.ndarray:  # [M, dim]
+        ...
+
+
+@runtime_checkable
+class ObjectEmbedder(Protocol):
+    """A MaskEmbedder whose features depend on the masks' object ids alone (the oracle): embed_views then reads
+    the ids from masks.zarr instead of decoding images and masks."""
+
+    def embed_objects(self, object_ids: np.ndarray, view_index: int) -> np.ndarray:  # int32 [M] -> [M, dim]
+        ...
+
+
+@runtime_checkable
+class BatchMaskEmbedder(Protocol):
+    """A MaskEmbedder that embeds several levels' masks in shared batches: one [M_l, dim] array per level of
+    `items` ((image uint8 [H,W,3], LevelMasks) pairs), in order, equal to embed_masks level by level."""
+
+    def embed_many(self, items: Iterable[tuple[np.ndarray, LevelMasks]]) -> Iterator[np.ndarray]:
         ...
