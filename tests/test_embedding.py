@@ -129,3 +129,38 @@ def test_oracle_embed_stage_bytes_equal_the_per_level_path(tmp_path, monkeypatch
     assert made and made[0].calls == 5 * 4  # views x levels: the reference path really ran
     assert _hash_tree(path) == fast
     assert open_store(path, FEATURES).sizes["M"] > 0
+
+
+class _Batched(_PerLevel):
+    """A BatchMaskEmbedder: embed_views must hand it all levels of a view at once."""
+
+    def __init__(self, oracle: OracleImage):
+        super().__init__(oracle)
+        self.batches = []
+
+    def embed_many(self, items):
+        items = list(items)
+        self.batches.append(len(items))
+        for image, level in items:
+            yield self.oracle.embed_masks(image, level, 0)
+
+
+def test_embed_views_takes_the_declared_hooks(tmp_path):
+    """ObjectEmbedder (embed_objects) and BatchMaskEmbedder (embed_many) are declared protocols: the oracle and CLIP
+    classes are what they say, and embed_views takes each one's path (same features as the per-level one)."""
+    from pipeline.preprocess.embedding import embed_views
+    from pipeline.preprocess.encoders.base import BatchMaskEmbedder, ObjectEmbedder
+    from pipeline.preprocess.encoders.clip import OpenClipEncoder
+
+    assert issubclass(OracleImage, ObjectEmbedder) and not issubclass(OracleImage, BatchMaskEmbedder)
+    assert issubclass(OpenClipEncoder, BatchMaskEmbedder) and not issubclass(OpenClipEncoder, ObjectEmbedder)
+    store = _random_masks_store(tmp_path / "masks.zarr", with_object=True)
+    images = np.zeros((3, 9, 11, 3), np.uint8)
+    oracle = OracleImage({1: "mug", 2: "red apple", 3: "plate"})
+    per_level, batched = _PerLevel(oracle), _Batched(oracle)
+    ref, _ = embed_views(images, store, per_level, ItemCheckpoints(tmp_path / "a", 0), 512)
+    got, _ = embed_views(images, store, batched, ItemCheckpoints(tmp_path / "b", 0), 512)
+    objs, _ = embed_views(images, store, oracle, ItemCheckpoints(tmp_path / "c", 0), 512)
+    assert per_level.calls == 9 and batched.batches == [3, 3, 3] and batched.calls == 0
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(objs, ref)  # view index 0 everywhere: no noise, so the paths agree

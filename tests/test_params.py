@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from pipeline.core.errors import ParamError
-from pipeline.core.params import ParamsFile, from_dict
+from pipeline.core.params import ParamsFile, choices, from_dict
 
 
 @dataclass(frozen=True)
@@ -113,3 +113,47 @@ def test_yaml_error_names_the_line(tmp_path):
     p.write_text("base:\n  seed: 0\nstage1:\n  iterations: [1, 2\n")
     with pytest.raises(ParamError, match=r"params.yaml: line \d+, column \d+: not valid YAML"):
         ParamsFile.load(p)
+
+
+_KIND = choices({"a": 1, "b": 2})
+
+
+@dataclass(frozen=True)
+class _Chosen:
+    kind: _KIND = "a"  # type: ignore[valid-type]
+
+
+def test_choices_is_the_literal_of_a_registry_and_stays_strict():
+    from typing import get_args
+
+    assert from_dict(_Chosen, {"kind": "b"}, "p: ns").kind == "b"
+    with pytest.raises(ParamError) as e:
+        from_dict(_Chosen, {"kind": "c"}, "p: ns")
+    assert str(e.value) == "p: ns.kind: expected one of 'a', 'b', got 'c'"
+    assert get_args(choices({"x": None})) == ("x",)
+    with pytest.raises(TypeError):
+        choices({})
+
+
+@pytest.mark.parametrize("cls, key, registry", [
+    ("pipeline.metrics.report.MetricsConfig", "protocol", "pipeline.metrics.lerf2d.PROTOCOLS"),
+    ("pipeline.preprocess.segmentation.SegmentConfig", "backend", "pipeline.preprocess.segmentation.SEGMENT_BACKENDS"),
+    ("pipeline.preprocess.embedding.EmbedConfig", "backend", "pipeline.preprocess.embedding.EMBED_BACKENDS"),
+    ("pipeline.train.stage2.Stage2Config", "decoder", "pipeline.models.attention.DECODERS"),
+])
+def test_registry_choices_are_the_registry_keys(cls, key, registry):
+    """A setting that names a registry entry accepts exactly the registry's names (no Literal copied elsewhere),
+    and an unknown one is a one-line ParamError naming the key and the choices."""
+    import importlib
+    import typing
+
+    def get(path):
+        mod, name = path.rsplit(".", 1)
+        return getattr(importlib.import_module(mod), name)
+
+    c, reg = get(cls), get(registry)
+    assert typing.get_args(typing.get_type_hints(c)[key]) == tuple(reg)
+    with pytest.raises(ParamError) as e:
+        from_dict(c, {key: "nope"}, f"params.yaml: {key}space")
+    want = ", ".join(map(repr, reg))
+    assert str(e.value) == f"params.yaml: {key}space.{key}: expected one of {want}, got 'nope'"

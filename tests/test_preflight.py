@@ -96,3 +96,54 @@ def test_cli_check_writes_the_report_or_fails_with_one_line(tmp_path, capsys):
     assert doc["profile"] == "own_oracle" and [c["name"] for c in doc["checks"]] == [
         "layout", "cameras", "labels", "masks", "features"]
     assert str(root) not in json.dumps(doc)  # no machine-specific paths in a DVC output
+
+
+def test_a_new_backend_is_one_registry_entry(tmp_path, monkeypatch):
+    """A segment/embed backend added to its registry is built, keyed and pre-flight checked through its entry alone
+    (make, inputs, check), and the oracle/SAM/CLIP entries keep their own checks."""
+    from pipeline.preprocess import embedding, segmentation
+    from pipeline.preprocess.embedding import EmbedBackend, embedder_inputs, make_mask_embedder, make_text_encoder
+    from pipeline.preprocess.segmentation import SegmentBackend, make_segmenter, segmenter_inputs
+
+    made = []
+
+    def check_seg(cfg, scene_dir, names):
+        assert names is not None and len(names) == 4  # a LERF layout: the views are known before import
+        return f"toy masks for {len(names)} views"
+
+    monkeypatch.setitem(segmentation.SEGMENT_BACKENDS, "toy", SegmentBackend(
+        lambda cfg, d, dev: made.append(("seg", d, dev)) or "segmenter", lambda cfg, d: [d / "toy"], check_seg))
+    monkeypatch.setitem(embedding.EMBED_BACKENDS, "toy", EmbedBackend(
+        lambda cfg, seed, dev: ("text", seed), lambda cfg, d, seed, dev: ("masks", seed), lambda cfg, d: [],
+        lambda cfg, d: "toy features"))
+    seg, emb = SegmentConfig(backend="toy"), EmbedConfig(backend="toy")
+    make_scene(tmp_path / "s")
+    assert make_segmenter(seg, tmp_path / "s", "cpu") == "segmenter" and made == [("seg", tmp_path / "s", "cpu")]
+    assert segmenter_inputs(seg, tmp_path / "s") == [tmp_path / "s" / "toy"]
+    assert make_text_encoder(emb, 3, "cpu") == ("text", 3) and make_mask_embedder(emb, tmp_path, 4, "cpu") == (
+        "masks", 4)
+    assert embedder_inputs(emb, tmp_path) == []
+    lines = _lines(preflight(tmp_path / "s", ImportConfig(), seg, emb))
+    assert lines["masks"] == "ok   masks: toy masks for 4 views" and lines["features"] == "ok   features: toy features"
+    # the built-in entries: what each reads, and what the query stage may score
+    assert segmenter_inputs(SegmentConfig(backend="oracle"), tmp_path) == [tmp_path / "oracle" / "masks"]
+    assert embedder_inputs(EmbedConfig(backend="oracle"), tmp_path) == [tmp_path / "oracle" / "objects.json"]
+    assert segmenter_inputs(SegmentConfig(), tmp_path) == [] == embedder_inputs(EmbedConfig(), tmp_path)
+    assert [n for n, b in segmentation.SEGMENT_BACKENDS.items() if b.object_ids] == ["oracle"]
+    assert [n for n, b in embedding.EMBED_BACKENDS.items() if b.ceiling] == ["oracle"]
+
+
+def test_scannet_layout_checks_the_oracle_masks_folder(tmp_path):
+    """A ScanNet layout lists its views only at import: the oracle segment check looks for the folder."""
+    from pipeline.synth import SynthConfig, write_scene
+
+    write_scene(tmp_path / "s", SynthConfig(kind="scannet", objects="room", n_views=2, width=32, height=24,
+                                            n_points=50, seed=1))
+    lines = _lines(preflight(tmp_path / "s", ImportConfig(), *ORACLE))
+    assert lines["masks"] == f"ok   masks: segment.backend oracle: {tmp_path / 's' / 'oracle' / 'masks'}"
+    assert lines["features"].startswith("ok   features: embed.backend oracle: ")
+    import shutil
+
+    shutil.rmtree(tmp_path / "s" / "oracle" / "masks")
+    lines = _lines(preflight(tmp_path / "s", ImportConfig(), *ORACLE))
+    assert lines["masks"] == f"FAIL masks: {tmp_path / 's' / 'oracle' / 'masks'}: not found (segment.backend: oracle)"

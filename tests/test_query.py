@@ -80,6 +80,34 @@ def test_relevancy_maps_equal_a_direct_loop():
     torch.testing.assert_close(g, out.permute(0, 2, 3, 1).reshape(3, 12, 2))
 
 
+def test_a_new_relevancy_formula_is_one_registry_entry(monkeypatch):
+    """A formula added to RELEVANCY reaches 2D maps and 3D relevancy on both paths (the fast one hands it the text
+    scores) and the perfect-feature ceiling, by name (toy formula: the plain cosine with each positive)."""
+    from pipeline.query import relevancy as R
+    from pipeline.query.ceiling import perfect_relevancy
+
+    monkeypatch.setitem(R.RELEVANCY, "cosine", lambda f, pos, neg, t, chunk: f.float() @ pos.float().T)
+    mods = [_module(1), MLPDecoder(8, 32, hidden=16, seed=2)]   # fast path, direct path
+    ld = torch.randn(2, 3, 4, 8, generator=torch.Generator().manual_seed(4))
+    pos, neg = _texts(2, seed=5), _texts(4, seed=6)
+    ref = torch.stack([(language_features(ld[i], m, fast=False) @ pos.T).permute(2, 0, 1)
+                       for i, m in enumerate(mods)])                                   # [L, Q, H, W]
+    out = relevancy_maps(ld, mods, pos, neg, formula="cosine")
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=0)
+    assert not torch.allclose(out, relevancy_maps(ld, mods, pos, neg), atol=0.05)  # not LERF's numbers
+    g = gaussian_relevancy(ld.reshape(2, 12, 8), mods, pos, neg, formula="cosine")
+    torch.testing.assert_close(g, out.permute(0, 2, 3, 1).reshape(2, 12, 2))
+
+    class Text:
+        def encode_image_names(self, names):
+            return F.normalize(torch.ones(len(names), 32), dim=-1).numpy()
+
+    c = perfect_relevancy(torch.zeros(3, 4, dtype=torch.int64).numpy(), {}, Text(), pos, neg, 10.0, "cosine")
+    torch.testing.assert_close(c, (F.normalize(torch.ones(1, 32), dim=-1) @ pos.T)[0][:, None, None].expand(2, 3, 4))
+    with pytest.raises(ValueError, match="unknown relevancy formula 'nope'"):
+        relevancy(ld[0], pos, neg, formula="nope")
+
+
 def _rel() -> torch.Tensor:
     """[L=2, N=6, Q=3]: q0 best on level 0 (Gaussians 0, 1), q1 matches nothing (all < 0.5; its max 0.45 is on
     level 0), q2 best on level 1 (Gaussians 3, 4)."""

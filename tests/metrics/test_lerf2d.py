@@ -336,6 +336,49 @@ def test_shape_mismatch_and_bad_protocol():
                                                                           np.zeros((1, 4))), "lerf")
 
 
+def test_a_new_protocol_is_one_registry_entry(monkeypatch):
+    """A Protocol2D added to PROTOCOLS is used by name everywhere: its box filter smooths and localises, its clean-up
+    and IoU dtype score (toy protocol: no filter, no clean-up, so every number is computed by hand here)."""
+    calls = []
+
+    def ident(x):
+        calls.append(x.shape)
+        return np.asarray(x, np.float32)
+
+    toy = L.Protocol2D("toy", ident, lambda x: np.asarray(x, np.float64), lambda m: np.asarray(m, bool), np.float32)
+    monkeypatch.setitem(L.PROTOCOLS, "toy", toy)
+    r = np.zeros((2, 6, 8), np.float32)
+    r[0, 1:3, 1:4] = 0.9          # level 0: a 2x3 blob, peak 0.9
+    r[1, 2:5, 4:8] = 0.6          # level 1: a 3x4 blob, peak 0.6
+    gt = np.zeros((6, 8), bool)
+    gt[1:3, 1:3] = True
+    res = L.evaluate_query_2d(r, _gt(gt, [(1, 1, 2, 2)]), "toy", mask_thresh=0.4)
+    assert calls  # the entry's filter ran
+    assert res.level == 0 and res.level_scores == pytest.approx((0.9, 0.6))  # smoothed = 0.5 (r + r) = r
+    np.testing.assert_array_equal(res.pred_mask, r[0] > 0.63)  # clip(2 r / 0.9 - 1) > 0.4 <=> r > 0.63
+    assert res.iou == pytest.approx(4 / 6) and res.ious[1] == 0.0
+    assert res.loc_level == 0 and res.hit and len(res.loc_points) == 6
+    assert L.box_filter(r[0], "toy").dtype == np.float32
+    with pytest.raises(ValueError, match="unknown 2D protocol 'nope'"):
+        L.box_filter(r[0], "nope")
+
+
+def test_segment_levels_is_the_level_rule_of_the_scores():
+    """segment_levels (what `ask` answers with) gives the level and masks evaluate_query_2d scores; ties keep the
+    first level."""
+    rng = np.random.default_rng(3)
+    for protocol in L.PROTOCOLS:
+        r = rng.random((3, 40, 50)).astype(np.float32)
+        level, masks, scores = L.segment_levels(r, protocol, 0.5)
+        res = L.evaluate_query_2d(r, _gt(np.zeros((40, 50), bool)), protocol, mask_thresh=0.5)
+        assert level == res.level and tuple(scores) == res.level_scores
+        np.testing.assert_array_equal(masks[level], res.pred_mask)
+        for lv in range(3):
+            np.testing.assert_array_equal(masks[lv], L.predict_mask(r[lv], protocol, 0.5)[0])
+    same = np.stack([r[0]] * 2)
+    assert L.segment_levels(same)[0] == 0
+
+
 def test_unmatched_query_scores_an_empty_answer():
     """matched=False (the no-match rule fired): empty mask, IoU 0, no localization hit, whatever the map says."""
     from pipeline.metrics.lerf2d import evaluate_query_2d

@@ -130,3 +130,63 @@ def test_nearest_centroid_init_is_the_gaussian_assignment():
         got = mod.attention(m)
     assert float((got - ref).abs().max()) < 2e-2  # the remaining rows keep 1% of their random init
     assert torch.equal(got.argmax(1), ((m[:, None] - centers[None]) ** 2).sum(-1).argmin(1))
+
+
+class _Linear(torch.nn.Module):
+    """A decoder the registry does not ship: one Linear layer d -> D (what a new DECODERS entry provides)."""
+
+    kind = "linear"
+
+    def __init__(self, d: int, D: int, seed: int = 0):
+        super().__init__()
+        self.d, self.D = d, D
+        self.lin = torch.nn.Linear(d, D)
+
+    def forward(self, m):
+        return self.lin(m), None
+
+    @classmethod
+    def for_stage2(cls, cfg, d, D, codebook, seed):
+        return cls(d, D, seed)
+
+    def param_groups(self, cfg):
+        return [{"params": list(self.parameters()), "lr": cfg.lr}]
+
+    def shape(self):
+        return {}
+
+    @classmethod
+    def from_state(cls, st):
+        return cls(st.d, st.D)
+
+
+def test_decoder_state_fields_are_the_stored_attrs():
+    """meta() is stage2.zarr's attrs["decoders"][level], key for key and in order (stored bytes); from_meta reads
+    it back (keys it does not know are ignored)."""
+    from pipeline.models.attention import DECODERS
+
+    assert list(DECODERS) == ["attention", "mlp"]
+    att = DecoderState.from_module(_module(seed=2))
+    assert list(att.meta().items()) == [("kind", "attention"), ("d", 16), ("D", 64), ("n_codes", 12), ("d_h", 32),
+                                        ("hidden", 0)]
+    mlp = DecoderState.from_module(MLPDecoder(16, 64, hidden=32))
+    assert mlp.meta() == {"kind": "mlp", "d": 16, "D": 64, "n_codes": 0, "d_h": 0, "hidden": 32}
+    for st in (att, mlp):
+        back = DecoderState.from_meta({**st.meta(), "future": 1}, st.arrays)
+        assert back.meta() == st.meta() and back.arrays is st.arrays
+
+
+def test_a_new_decoder_is_one_registry_entry(monkeypatch):
+    from pipeline.models.attention import DECODERS
+
+    monkeypatch.setitem(DECODERS, "linear", _Linear)
+    orig = _Linear(16, 64)
+    st = DecoderState.from_module(orig)
+    assert st.meta() == {"kind": "linear", "d": 16, "D": 64, "n_codes": 0, "d_h": 0, "hidden": 0}
+    back = st.to_module()
+    m = torch.randn(4, 16)
+    with torch.no_grad():
+        assert isinstance(back, _Linear) and torch.equal(back(m)[0], orig(m)[0])
+    monkeypatch.delitem(DECODERS, "linear")
+    with pytest.raises(ValueError, match="unknown decoder kind 'linear'"):
+        st.to_module()

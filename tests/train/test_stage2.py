@@ -89,6 +89,20 @@ def test_mlp_decoder_ablation_trains():
     assert lv.final_cos > 0.9 and lv.usage.sum() > 0
 
 
+def test_a_new_decoder_trains_through_its_registry_entry(monkeypatch):
+    """Stage 2 builds, optimises and stores a decoder by its DECODERS entry alone (a one-layer linear decoder)."""
+    from pipeline.models.attention import DECODERS
+    from tests.models.test_attention import _Linear
+
+    monkeypatch.setitem(DECODERS, "linear", _Linear)
+    data, _, _ = _synthetic(seed=4)
+    lv = train_stage2(data, replace(CFG, decoder="linear", iterations=100)).levels[0]
+    assert lv.state.kind == "linear" and sorted(lv.state.arrays) == ["lin.bias", "lin.weight"]
+    assert lv.final_entropy == 0.0 and lv.final_cos > 0.5 and lv.curves.cos[-1] > lv.curves.cos[0]
+    with pytest.raises(ParamError, match="decoder: expected one of 'attention', 'mlp', 'linear', got 'nope'"):
+        replace(CFG, decoder="nope").validate()
+
+
 def test_resume_is_exact(tmp_path, capsys):
     data, _, _ = _synthetic(seed=5)
     cfg = replace(CFG, iterations=100)
