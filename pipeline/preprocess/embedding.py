@@ -66,11 +66,19 @@ def _clip_text(cfg: EmbedConfig, seed: int, device) -> TextEncoder:
     return OpenClipEncoder(cfg.model, cfg.pretrained, device=device, batch_size=cfg.batch_size)
 
 
+def _clip_masks(cfg: EmbedConfig, scene_dir: Path, seed: int, device) -> MaskEmbedder:
+    return _clip_text(cfg, seed, device)  # one OpenClipEncoder embeds texts and mask crops
+
+
 def _clip_check(cfg: EmbedConfig, scene_dir: Path) -> str:
     from pipeline.preprocess.encoders.clip import resolve_pretrained
 
     path, _ = resolve_pretrained(cfg.model, cfg.pretrained)
     return f"embed.backend open_clip: {cfg.model} weights {path}"
+
+
+def _oracle_inputs(cfg: EmbedConfig, scene_dir: Path) -> list[Path]:
+    return [scene_dir / "oracle" / "objects.json"]
 
 
 def _oracle_objects(scene_dir: Path) -> Path:
@@ -100,10 +108,8 @@ def _oracle_check(cfg: EmbedConfig, scene_dir: Path) -> str:
 
 
 EMBED_BACKENDS: dict[str, EmbedBackend] = {
-    "open_clip": EmbedBackend(_clip_text, lambda cfg, scene_dir, seed, device: _clip_text(cfg, seed, device),
-                              lambda cfg, scene_dir: [], _clip_check),
-    "oracle": EmbedBackend(_oracle_text, _oracle_masks, lambda cfg, scene_dir: [scene_dir / "oracle" / "objects.json"],
-                           _oracle_check, ceiling=True),
+    "open_clip": EmbedBackend(_clip_text, _clip_masks, lambda cfg, scene_dir: [], _clip_check),
+    "oracle": EmbedBackend(_oracle_text, _oracle_masks, _oracle_inputs, _oracle_check, ceiling=True),
 }
 EmbedBackendName = choices(EMBED_BACKENDS)
 
