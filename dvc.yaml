@@ -180,6 +180,7 @@ stages:
         - pipeline/render/torch_backend.py
         - pipeline/render/weights.py
         - pipeline/scene/ply.py
+        - pipeline/train/checkpoint.py
         - pipeline/train/losses.py
         - pipeline/train/stage1.py
         - pipeline/train/stage1_config.py
@@ -227,6 +228,7 @@ stages:
         - pipeline/render/sh.py
         - pipeline/render/tiles.py
         - pipeline/render/torch_backend.py
+        - pipeline/train/checkpoint.py
         - pipeline/train/stage2.py
         - pipeline/train/supervision.py
       params:

@@ -93,30 +93,35 @@ codebook:
   silhouette_sample: 10000
 
 stage1:  # paper: 30k iterations, appearance only for the first 15k, then jointly the feature field (lambda_LD 0.01)
-  iterations: 30000
-  feature_start: 15000
-  densify_until: 15000
-  refine_start: 500
-  refine_every: 100
-  reset_every: 3000
-  sh_degree: 3
-  sh_degree_interval: 1000
-  lambda_ld: 0.01
-  lambda_sem_alpha: 0.01
-  sem_opacity_start: appearance
-  ssim_lambda: 0.2
-  pe_freqs: 10
-  field_width: 128
-  field_layers: 3
-  field_contract: true
-  field_lr: 1.0e-3
-  levels: [s, m, l]
-  ld_dim: 16
-  batch_size: 1
-  frozen_points: false
-  log_every: 100
-  eval_every: 0
-  ckpt_every: 1000
+  # groups: pipeline/train/stage1_config.py (densify uses gsplat DefaultStrategy's own names)
+  schedule:
+    iterations: 30000
+    feature_start: 15000
+    batch_size: 1
+    log_every: 100
+    eval_every: 0
+    ckpt_every: 1000
+  appearance:
+    sh_degree: 3
+    sh_degree_interval: 1000
+    ssim_lambda: 0.2
+    frozen_points: false
+  densify:
+    refine_start_iter: 500
+    refine_stop_iter: 15000
+    refine_every: 100
+    reset_every: 3000
+  field:
+    levels: [s, m, l]
+    ld_dim: 16
+    pe_freqs: 10
+    width: 128
+    layers: 3
+    contract: true
+    lr: 1.0e-3
+    lambda_ld: 0.01
+    lambda_sem_alpha: 0.01
+    sem_opacity_start: appearance
 
 stage2:  # paper: 10k iterations, 32,768 sampled pixels, d_h 128, lambda_entropy 0.001
   iterations: 10000
@@ -217,17 +222,21 @@ profiles:
       k_min: 4
       k_max: 16
     stage1:
-      iterations: 600
-      feature_start: 300
-      densify_until: 300
-      refine_start: 100
-      refine_every: 50
-      reset_every: 100000
-      sh_degree: 1
-      sh_degree_interval: 100
-      field_lr: 0.003  # the short schedule's 300 joint iterations (paper: 15k at 1e-3)
-      log_every: 20
-      ckpt_every: 100
+      schedule:
+        iterations: 600
+        feature_start: 300
+        log_every: 20
+        ckpt_every: 100
+      appearance:
+        sh_degree: 1
+        sh_degree_interval: 100
+      densify:
+        refine_start_iter: 100
+        refine_stop_iter: 300
+        refine_every: 50
+        reset_every: 100000
+      field:
+        lr: 0.003  # the short schedule's 300 joint iterations (paper: 15k at 1e-3)
     stage2:
       iterations: 300
       n_pixels: 4096
@@ -251,16 +260,20 @@ profiles:
       k_min: 4
       k_max: 16
     stage1:
-      iterations: 300
-      feature_start: 100
-      densify_until: 0
-      frozen_points: true
-      levels: [default]
-      reset_every: 100000
-      sh_degree: 1
-      sh_degree_interval: 100
-      log_every: 20
-      ckpt_every: 100
+      schedule:
+        iterations: 300
+        feature_start: 100
+        log_every: 20
+        ckpt_every: 100
+      appearance:
+        sh_degree: 1
+        sh_degree_interval: 100
+        frozen_points: true
+      densify:
+        refine_stop_iter: 0
+        reset_every: 100000
+      field:
+        levels: [default]
     stage2:
       iterations: 300
       n_pixels: 4096

@@ -37,8 +37,9 @@ TARGETS = {"stage1": "<= 6 min", "stage2": "<= 60 s", "total": "<= 7 min", "peak
 
 SMOKE_PROFILE = {
     "codebook": {"k_min": 2, "k_max": 4, "n_init": 1, "max_iter": 10},
-    "stage1": {"iterations": 12, "feature_start": 6, "densify_until": 6, "refine_start": 2, "refine_every": 2,
-               "reset_every": 100000, "sh_degree": 1, "sh_degree_interval": 4, "log_every": 4, "ckpt_every": 0},
+    "stage1": {"schedule": {"iterations": 12, "feature_start": 6, "log_every": 4, "ckpt_every": 0},
+               "densify": {"refine_stop_iter": 6, "refine_start_iter": 2, "refine_every": 2, "reset_every": 100000},
+               "appearance": {"sh_degree": 1, "sh_degree_interval": 4}},
     "stage2": {"iterations": 20, "n_pixels": 256, "pool_per_view": 512, "log_every": 10, "ckpt_every": 10},
 }
 

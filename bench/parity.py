@@ -73,7 +73,7 @@ INFO = ("n_gaussians",)  # reported, not judged (densification may legitimately 
 # the scene profile's overrides in --smoke: a few iterations of every trained stage
 SMOKE_PROFILE = {
     "codebook": {"n_init": 1, "max_iter": 10},
-    "stage1": {"iterations": 10, "feature_start": 5, "log_every": 5, "ckpt_every": 0},
+    "stage1": {"schedule": {"iterations": 10, "feature_start": 5, "log_every": 5, "ckpt_every": 0}},
     "stage2": {"iterations": 10, "n_pixels": 256, "pool_per_view": 512, "log_every": 10, "ckpt_every": 10},
 }
 
@@ -252,8 +252,23 @@ class ParityReport(Report):
 
 
 # ------------------------------------------------------------------------------------------ running
-# profile keys --schedule paper keeps (what the scene is, not how long it trains)
-SCENE_KEYS = {"stage1": ("frozen_points", "levels", "ld_dim"), "stage2": ()}
+# profile keys --schedule paper keeps (what the scene is, not how long it trains): <group>.<key> paths
+SCENE_KEYS = {"stage1": ("appearance.frozen_points", "field.levels", "field.ld_dim"), "stage2": ()}
+
+
+def _keep(section: dict, paths: tuple[str, ...]) -> dict:
+    """Only the dotted `paths` of a nested profile section (a stage1 group left empty is dropped)."""
+    out: dict = {}
+    for path in paths:
+        *groups, key = path.split(".")
+        src, dst = section, out
+        for g in groups:
+            src = src.get(g) or {}
+        if key in src:
+            for g in groups:
+                dst = dst.setdefault(g, {})
+            dst[key] = src[key]
+    return out
 
 
 def prepare_root(root: Path, params: dict, scene: str, smoke: bool, seed: int | None = None,
@@ -262,6 +277,8 @@ def prepare_root(root: Path, params: dict, scene: str, smoke: bool, seed: int | 
     `seed`, base.seed (and the profile's, if it sets one) replaced -- a run of another seed measures the
     run-to-run spread the tolerances must allow for; with schedule "paper", the profile's stage1/stage2
     overrides dropped but for SCENE_KEYS (the paper's 30k + 10k iterations, the scene's own backends)."""
+    from pipeline.core.params import deep_merge
+
     root.mkdir(parents=True, exist_ok=True)
     shutil.copy2(ROOT / "dvc.yaml", root / "dvc.yaml")
     if not smoke and seed is None and schedule is None:
@@ -270,10 +287,10 @@ def prepare_root(root: Path, params: dict, scene: str, smoke: bool, seed: int | 
     prof = params["profiles"][params["scenes"][scene]]
     if schedule == "paper":
         for ns, keep in SCENE_KEYS.items():
-            prof[ns] = {k: v for k, v in (prof.get(ns) or {}).items() if k in keep}
+            prof[ns] = _keep(prof.get(ns) or {}, keep)
     if smoke:
         for ns, over in SMOKE_PROFILE.items():
-            prof[ns] = {**(prof.get(ns) or {}), **over}
+            prof[ns] = deep_merge(prof.get(ns) or {}, over)
     if seed is not None:
         params["base"]["seed"] = int(seed)
         if "seed" in (prof.get("base") or {}):

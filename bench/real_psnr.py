@@ -32,7 +32,9 @@ from bench.common import Report, parser, setup, sync
 from pipeline.models.gaussians import GAUSSIAN_KEYS
 from pipeline.scene.lerf import ImportConfig, import_lerf_scene
 from pipeline.train.losses import photometric_loss
+from pipeline.core.params import to_dict
 from pipeline.train.stage1 import Stage1Config, Stage1Data, Stage1Trainer
+from pipeline.train.stage1_config import AppearanceConfig, DensifyConfig, FieldConfig, ScheduleConfig
 from pipeline.train.stage1_eval import evaluate_views
 
 
@@ -66,9 +68,11 @@ class PlainGsplat:
                "shN": 2.5e-3 / 20}  # gsplat examples/simple_trainer.py
         self.opts = {k: torch.optim.Adam([{"params": [self.p[k]], "lr": lrs[k], "name": k}], eps=1e-15,
                                          fused=dev.type == "cuda") for k in self.p}
-        self.sched = torch.optim.lr_scheduler.ExponentialLR(self.opts["means"], gamma=0.01 ** (1.0 / cfg.iterations))
-        self.strategy = DefaultStrategy(refine_start_iter=cfg.refine_start, refine_stop_iter=cfg.densify_until,
-                                        reset_every=cfg.reset_every, refine_every=cfg.refine_every, verbose=False)
+        gamma = 0.01 ** (1.0 / cfg.schedule.iterations)
+        self.sched = torch.optim.lr_scheduler.ExponentialLR(self.opts["means"], gamma=gamma)
+        # gsplat's own strategy with stage 1's densify settings (DefaultStrategy's names; gsplat's opacity reset)
+        dens = {k: v for k, v in dataclasses.asdict(cfg.densify).items() if k != "fix_opacity_reset"}
+        self.strategy = DefaultStrategy(**dens, verbose=False)
         self.strategy.check_sanity(self.p, self.opts)
         self.state = self.strategy.initialize_state(scene_scale=tr.scene_scale)
         self.tr, self.cfg = tr, cfg
@@ -85,12 +89,13 @@ class PlainGsplat:
         p, tr = self.p, self.tr
         cams = tr.schedule[step]  # [B] the same views as stage 1 at this step
         gt = tr.images[cams].float() / 255.0  # [B, H, W, 3]
-        sh = min(step // self.cfg.sh_degree_interval, self.cfg.sh_degree)
+        a = self.cfg.appearance
+        sh = min(step // a.sh_degree_interval, a.sh_degree)
         img, _, info = self.raster(p["means"], p["quats"], torch.exp(p["scales"]), torch.sigmoid(p["opacities"]),
                                    torch.cat([p["sh0"], p["shN"]], 1), tr.w2c[cams], tr.Ks[cams], tr.W, tr.H,
                                    sh_degree=sh)  # [B, H, W, 3]
         self.strategy.step_pre_backward(p, self.opts, self.state, step, info)
-        photometric_loss(img, gt, self.cfg.ssim_lambda).backward()
+        photometric_loss(img, gt, a.ssim_lambda).backward()
         for o in self.opts.values():
             o.step()
             o.zero_grad(set_to_none=True)
@@ -102,7 +107,7 @@ def score(tr: Stage1Trainer, gaussians) -> dict[str, float]:
     """Held-out PSNR/SSIM of `gaussians`, rendered by the same code for both runs."""
     with torch.no_grad():
         return evaluate_views(gaussians, tr.field, tr.images, tr.Ks, tr.w2c, tr.ld_index, tr.codes, tr.eval_idx,
-                              tr.cfg.levels)
+                              tr.cfg.field.levels)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -124,22 +129,23 @@ def main(argv: list[str] | None = None) -> dict:
     t_import = time.perf_counter() - t0
     # gsplat simple_trainer's schedule (refine from 500 every 100 until 15k, opacity reset every 3000, SH degree up
     # every 1000); the smoke run does not densify (a code-path check, kept light)
-    dens = dict(densify_until=0, refine_start=0) if args.smoke else dict(
-        densify_until=min(15000, iters), refine_start=500, refine_every=100, reset_every=3000)
-    cfg = Stage1Config(iterations=iters, feature_start=iters, sh_degree=3,
-                       sh_degree_interval=max(1, iters // 10) if args.smoke else 1000, levels=("s",), eval_every=0,
-                       log_every=10**9, ckpt_every=0, seed=args.seed, **dens)
+    dens = DensifyConfig(refine_stop_iter=0, refine_start_iter=0) if args.smoke else DensifyConfig(
+        refine_stop_iter=min(15000, iters), refine_start_iter=500, refine_every=100, reset_every=3000)
+    cfg = Stage1Config(
+        schedule=ScheduleConfig(iterations=iters, feature_start=iters, eval_every=0, log_every=10**9, ckpt_every=0),
+        appearance=AppearanceConfig(sh_degree=3, sh_degree_interval=max(1, iters // 10) if args.smoke else 1000),
+        densify=dens, field=FieldConfig(levels=("s",))).checked()
     data = stage1_data(views)
     with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
         torch.manual_seed(args.seed)
-        tr = Stage1Trainer(data, cfg, dev)
+        tr = Stage1Trainer(data, cfg, dev, seed=args.seed)
     init = {k: v.detach().clone() for k, v in tr.params.items()}
     before = score(tr, tr.params)
     rep = Report("real_psnr", dev, list(argv if argv is not None else sys.argv[1:]),
                  {"scene": str(scene), "smoke": args.smoke, "views": len(views.names), "train": int(views.train.sum()),
                   "eval": int(views.eval.sum()), "width": views.width, "height": views.height,
                   "points": len(views.points_xyz), "iterations": iters, "holdout": args.holdout,
-                  "stage1": {k: v for k, v in dataclasses.asdict(cfg).items() if not isinstance(v, dict)}})
+                  "stage1": to_dict(cfg)})
     runs = {}
     sync(dev)
     t0 = time.perf_counter()

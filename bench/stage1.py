@@ -3,7 +3,7 @@
 One Stage1Trainer over N random Gaussians in the frusta of the LERF-sized camera ring (988x731, SH degree 3,
 one view per step, the trainer's own init for scenes without sparse points). Densification is off so every mode
 sees the same N: steps [0, F) are the appearance-only phase, steps [F, 2F) the joint phase (field + semantic
-rasterization + L_LD) as `field_visible_only: auto` runs it on this device, steps [2F, 3F) the joint phase with
+rasterization + L_LD) as `field.visible_only: auto` runs it on this device, steps [2F, 3F) the joint phase with
 the other choice (auto = the MLP on visible Gaussians on CPU, on every Gaussian on CUDA). The baseline is a
 minimal 3DGS loop on the same Gaussians: gsplat.rasterization (on CPU: our torch backend), the same
 0.8 L1 + 0.2 D-SSIM loss, backward, one fused Adam per tensor.
@@ -30,6 +30,7 @@ from bench.common import Report, lerf_cameras_np, parser, peak_memory, profile_f
 from pipeline.models.gaussians import GAUSSIAN_KEYS
 from pipeline.train.losses import photometric_loss
 from pipeline.train.stage1 import Stage1Config, Stage1Data, Stage1Trainer
+from pipeline.train.stage1_config import AppearanceConfig, DensifyConfig, ScheduleConfig
 
 TARGET_OVERHEAD, TARGET_FULL, TARGET_PEAK = "<= 1.2x", "<= 6 min (360 s)", "<= 8 GB"
 
@@ -63,7 +64,8 @@ class PlainLoop:
         self.p = {k: init[k].to(dev).requires_grad_(True) for k in GAUSSIAN_KEYS if k != "sem_opacities"}
         self.opts = [torch.optim.Adam([t], lr=1e-3, eps=1e-15, fused=dev.type == "cuda") for t in self.p.values()]
         self.images, self.Ks, self.w2c, self.schedule = tr.images, tr.Ks, tr.w2c, tr.schedule  # shared, not copied
-        self.W, self.H, self.sh_degree, self.ssim_lambda = tr.W, tr.H, tr.cfg.sh_degree, tr.cfg.ssim_lambda
+        a = tr.cfg.appearance
+        self.W, self.H, self.sh_degree, self.ssim_lambda = tr.W, tr.H, a.sh_degree, a.ssim_lambda
         self.step = 0
         if dev.type == "cuda":
             from gsplat import rasterization
@@ -106,25 +108,27 @@ def main(argv: list[str] | None = None) -> dict:
     warmup, repeats = (1, 2) if args.smoke else (10, 3)
     n_prof = args.profile if args.profile is not None else (5 if dev.type == "cuda" and not args.smoke else 0)
     phase = warmup + repeats * iters
-    cfg = Stage1Config(iterations=3 * phase + (n_prof + 1 if n_prof else 0), feature_start=phase, densify_until=0,
-                       sh_degree=3, sh_degree_interval=1,
-                       random_init_points=n, log_every=10**9, ckpt_every=0, seed=args.seed)
-    data = synthetic_data(views, W, H, len(cfg.levels), cfg.ld_dim, args.seed)
+    cfg = Stage1Config(
+        schedule=ScheduleConfig(iterations=3 * phase + (n_prof + 1 if n_prof else 0), feature_start=phase,
+                                log_every=10**9, ckpt_every=0),
+        appearance=AppearanceConfig(sh_degree=3, sh_degree_interval=1, random_init_points=n),
+        densify=DensifyConfig(refine_stop_iter=0)).checked()
+    data = synthetic_data(views, W, H, len(cfg.field.levels), cfg.field.ld_dim, args.seed)
     with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
         torch.manual_seed(args.seed)
-        tr = Stage1Trainer(data, cfg, dev)
+        tr = Stage1Trainer(data, cfg, dev, seed=args.seed)
     rep = Report("stage1", dev, list(argv if argv is not None else sys.argv[1:]),
                  {"smoke": args.smoke, "gaussians": n, "width": W, "height": H, "views": views, "sh_degree": 3,
-                  "batch_size": cfg.batch_size, "field_bf16": cfg.field_bf16 and dev.type == "cuda",
+                  "batch_size": cfg.schedule.batch_size, "field_bf16": cfg.field.bf16 and dev.type == "cuda",
                   "warmup": warmup, "iters": iters, "repeats": repeats, "densification": False})
     init = {k: v.detach().cpu().clone() for k, v in tr.params.items()}  # the plain loop starts from the same scene
-    step = iter(range(cfg.iterations))
+    step = iter(range(cfg.schedule.iterations))
     modes = {}
-    default = "always" if dev.type == "cpu" else "never"  # what field_visible_only: auto does on this device
+    default = "always" if dev.type == "cpu" else "never"  # what field.visible_only: auto does on this device
     other = {"always": "never", "never": "always"}[default]
     vis = {"appearance": default, "joint": default, "joint_alt": other}
     for key in ("appearance", "joint", "joint_alt"):  # steps [0, phase), [phase, 2 phase), [2 phase, 3 phase)
-        tr.cfg = dataclasses.replace(cfg, field_visible_only=vis[key])
+        tr.cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, visible_only=vis[key]))
         with peak_memory(dev) as mem:
             t = time_fn(lambda: tr.train_step(next(step)), dev, warmup=warmup, iters=iters, repeats=repeats)
         modes[key] = (t, mem["gb"])
@@ -143,7 +147,7 @@ def main(argv: list[str] | None = None) -> dict:
     names = {"plain": "plain 3DGS step (" + ("gsplat" if dev.type == "cuda" else "torch backend") + ")",
              "appearance": "stage 1, appearance-only phase",
              "joint": f"stage 1, with the feature field (default here: MLP {field_on[default]})",
-             "joint_alt": f"stage 1, with the feature field, MLP {field_on[other]} (field_visible_only: {other})"}
+             "joint_alt": f"stage 1, with the feature field, MLP {field_on[other]} (field.visible_only: {other})"}
     plain_ms = modes["plain"][0].median
     for key in ("plain", "appearance", "joint", "joint_alt"):
         t, gb = modes[key]

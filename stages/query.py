@@ -56,7 +56,8 @@ def run(ctx: StageContext) -> None:
         else:
             objs = read_objects(ctx.paths.scene_dir)
             lists = [scene_classes(sorted(objs.items()))]
-    frozen = bool(open_store(ctx.paths.store("stage1"), STAGE1).attrs["params"]["stage1"]["frozen_points"])
+    stage1 = open_store(ctx.paths.store("stage1"), STAGE1).attrs["params"]["stage1"]
+    frozen = bool(stage1["appearance"]["frozen_points"])
     results = [classify_points(model, decoders, levels, text, cl, views["points_xyz"], cfg, frozen, device)
                for cl in lists]
     preds = [p for p, _ in results]

@@ -6,7 +6,6 @@ import csv
 import json
 import math
 import shutil
-from dataclasses import replace
 
 import numpy as np
 
@@ -30,7 +29,7 @@ def _num(x: float) -> float | None:
 
 
 def run(ctx: StageContext) -> None:
-    cfg = replace(ctx.get("stage1", Stage1Config), seed=ctx.base.seed)
+    cfg = ctx.get("stage1", Stage1Config)
     views = open_store(ctx.paths.store("views"), VIEWS)
     masks = open_store(ctx.paths.store("masks"), MASKS)
     pca = open_store(ctx.paths.store("pca"), PCA)
@@ -39,20 +38,22 @@ def run(ctx: StageContext) -> None:
     if masks.sizes["V"] != views.sizes["V"] or (masks.sizes["H"], masks.sizes["W"]) != (views.sizes["H"], views.sizes["W"]):
         raise InputError(f"{masks.path}: {masks.sizes['V']} views of {masks.sizes['W']}x{masks.sizes['H']} do not "
                          f"match {views.path} ({views.sizes['V']} of {views.sizes['W']}x{views.sizes['H']})")
-    if views.attrs.get("kind") == "scannet" and not cfg.frozen_points:
-        log("[stage1] ScanNet scene: frozen_points is the protocol's default; set stage1.frozen_points: true")
+    if views.attrs.get("kind") == "scannet" and not cfg.appearance.frozen_points:
+        log("[stage1] ScanNet scene: frozen_points is the protocol's default; set stage1.appearance.frozen_points: "
+            "true")
     data = Stage1Data(
         images=views["images"], K=views["K"], w2c=views["w2c"],
         train_idx=np.flatnonzero(views["train"]), eval_idx=np.flatnonzero(views["eval"]),
         points_xyz=views["points_xyz"], points_rgb=views["points_rgb"],
-        ld_index=row_index(masks, tuple(cfg.levels)), codes=pca["codes"].astype(np.float32))
-    res = train_stage1(data, cfg, ctx.device, ckpt_dir=ctx.paths.checkpoints(NAME))
+        ld_index=row_index(masks, tuple(cfg.field.levels)), codes=pca["codes"].astype(np.float32))
+    res = train_stage1(data, cfg, ctx.device, ckpt_dir=ctx.paths.checkpoints(NAME), seed=ctx.base.seed)
     params = ctx.resolved(stage1=cfg)
     with StoreWriter(ctx.paths.store("stage1"), STAGE1, stage=NAME, params=params,
                      attrs={"scene": ctx.paths.scene, "levels": list(res.levels), "scene_scale": res.scene_scale,
-                            "ld_dim": cfg.ld_dim, "iterations": res.iterations_done,
-                            "feature_source": cfg.feature_source, "ld_supervision": cfg.ld_supervision,
-                            "semantic_opacity": cfg.semantic_opacity}) as w:
+                            "ld_dim": cfg.field.ld_dim, "iterations": res.iterations_done,
+                            "feature_source": cfg.ablation.feature_source,
+                            "ld_supervision": cfg.ablation.ld_supervision,
+                            "semantic_opacity": cfg.ablation.semantic_opacity}) as w:
         for k, a in res.gaussians.items():
             w.write(k, a)
         for k, a in sorted(res.field_state.items()):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-from dataclasses import replace
 
 import numpy as np
 import torch
@@ -22,7 +21,7 @@ NAMESPACES = ("stage2",)
 
 
 def run(ctx: StageContext) -> None:
-    cfg = replace(ctx.get("stage2", Stage2Config), seed=ctx.base.seed)
+    cfg, seed = ctx.get("stage2", Stage2Config), ctx.base.seed
     device = ctx.device
     views = open_store(ctx.paths.store("views"), VIEWS)
     masks = open_store(ctx.paths.store("masks"), MASKS)
@@ -35,9 +34,9 @@ def run(ctx: StageContext) -> None:
     K = torch.as_tensor(views["K"], device=device)  # [V, 3, 3]
     w2c = torch.as_tensor(views["w2c"], device=device)  # [V, 4, 4]
     pools = build_pools(model.gaussians, model.field, model.levels, K, w2c, views.sizes["W"], views.sizes["H"], rows,
-                        np.flatnonzero(views["train"]).tolist(), cfg.pool_per_view, cfg.seed)
+                        np.flatnonzero(views["train"]).tolist(), cfg.pool_per_view, seed)
     data = Stage2Data(tuple(pools), feats["features"], cb["centroids"])
-    res = train_stage2(data, cfg, device, ckpt_dir=ctx.paths.checkpoints(NAME))
+    res = train_stage2(data, cfg, device, ckpt_dir=ctx.paths.checkpoints(NAME), seed=seed)
     arrays, meta = decoder_states_to_arrays({r.level: r.state for r in res.levels})
     with StoreWriter(ctx.paths.store("stage2"), STAGE2, stage=NAME, params=ctx.resolved(stage2=cfg),
                      attrs={"scene": ctx.paths.scene, "levels": list(model.levels), "decoders": meta,

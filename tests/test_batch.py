@@ -48,7 +48,7 @@ def project_doc() -> dict:
     broken = copy.deepcopy(empty)
     broken["import"] = {"holdout_every": "often"}
     victim = copy.deepcopy(empty)
-    victim["stage1"] = {"ckpt_every": 3}  # 30 iterations, a checkpoint every 3: the kill lands mid-stage
+    victim["stage1"] = {"schedule": {"ckpt_every": 3}}  # 30 iterations, a checkpoint every 3: the kill lands mid-stage
     victim["stage2"] = {"iterations": 10}
     doc["scenes"] = {GOOD: "tiny", BROKEN: "broken", VICTIM: "victim"}
     doc["synth"] = {GOOD: synth_entry(0), BROKEN: synth_entry(2), VICTIM: synth_entry(1)}

@@ -49,10 +49,10 @@ def test_usage_errors(proj):
 
 def test_bad_param_rejected_before_work(proj):
     doc = yaml.safe_load((proj / "params.yaml").read_text())
-    doc["stage1"]["lambda_ld"] = "big"
+    doc["stage1"]["field"]["lambda_ld"] = "big"
     (proj / "params.yaml").write_text(yaml.safe_dump(doc))
     r = _run(["stage1", "demo"], proj)
-    _one_line_error(r, 2, "stage1.lambda_ld: expected a number, got 'big'")
+    _one_line_error(r, 2, "stage1.field.lambda_ld: expected a number, got 'big'")
     assert not (proj / "data").exists()  # nothing written
 
 

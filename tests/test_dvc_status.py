@@ -81,10 +81,10 @@ def test_param_change_reruns_only_descendants(workspace):
         _edit(workspace, ["profiles", "demo", "pca", "dim"], 8)
         assert _stale(workspace) == {f"pca@{s}" for s in demo}
         (workspace / "params.yaml").write_text(orig)
-        _edit(workspace, ["stage1", "lambda_ld"], 0.02)  # a paper default both demo profiles inherit
+        _edit(workspace, ["stage1", "field", "lambda_ld"], 0.02)  # a paper default both demo profiles inherit
         assert _stale(workspace) == {f"stage1@{s}" for s in scenes}
         (workspace / "params.yaml").write_text(orig)
-        _edit(workspace, ["profiles", "paper", "stage1", "iterations"], 100)  # another profile: demo unaffected
+        _edit(workspace, ["profiles", "paper", "stage1", "schedule", "iterations"], 100)  # another profile: demo unaffected
         assert _stale(workspace) == set()
         (workspace / "params.yaml").write_text(orig)
         _edit(workspace, ["metrics", "protocol"], "langsplatv2")

@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from pipeline.core.errors import ParamError
-from pipeline.core.params import ParamsFile, from_dict
+from pipeline.core.params import ParamsFile, check, from_dict
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,39 @@ def test_profiles_override(tmp_path):
         pf.profile_of("nope")
     with pytest.raises(ParamError, match=r"profiles\.paper\.stage2: missing"):
         pf.section("stage2", "paper")
+
+
+def test_check_gives_a_config_built_in_python_the_loaders_errors():
+    assert check(Cfg(iterations=3, lr=1, levels=["m"]), "stage1") == Cfg(3, 1.0, ("m",))  # converted as from YAML
+    with pytest.raises(ParamError, match=r"^stage1\.inner\.k: expected an integer, got '3'"):
+        check(Cfg(inner=Inner(k="3")), "stage1")
+    with pytest.raises(ParamError, match=r"^stage1\.iterations: must be >= 1"):
+        check(Cfg(iterations=0), "stage1")
+    with pytest.raises(TypeError):
+        check(Cfg, "stage1")
+
+
+def test_profile_overrides_nested_groups_key_by_key(tmp_path):
+    p = _write(tmp_path, {"scenes": {"demo": "small"}, "stage1": {"iterations": 30, "inner": {"k": 2}},
+                          "profiles": {"small": {"stage1": {"inner": {"k": 5}}}}})
+    pf = ParamsFile.load(p)
+    assert pf.get("stage1", "small", Cfg) == Cfg(iterations=30, inner=Inner(5))
+
+
+@pytest.mark.parametrize("namespace, data, msg", [
+    ("stage1", {"seed": 1}, r"stage1\.seed: unknown parameter"),  # the seed is base.seed
+    ("stage2", {"seed": 1}, r"stage2\.seed: unknown parameter"),
+    ("segment", {"sam": {"levels": ["s"]}}, r"segment\.sam\.levels: unknown parameter"),  # segment.levels decides
+])
+def test_keys_that_would_do_nothing_are_refused(namespace, data, msg):
+    """A key a stage accepted and then overrode (seed by base.seed, sam.levels by segment.levels) is an error."""
+    from pipeline.preprocess.segmentation import SegmentConfig
+    from pipeline.train.stage1_config import Stage1Config
+    from pipeline.train.stage2 import Stage2Config
+
+    cls = {"stage1": Stage1Config, "stage2": Stage2Config, "segment": SegmentConfig}[namespace]
+    with pytest.raises(ParamError, match=msg):
+        from_dict(cls, data, namespace)
 
 
 def test_repo_params_yaml_is_valid():

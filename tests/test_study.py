@@ -48,8 +48,8 @@ def test_queue_commands_cover_every_variant():
     assert all(c[:4] == ["dvc", "exp", "run", "--queue"] for c in cmds)
     by = {c[c.index("-n") + 1]: c for c in cmds}
     assert "-S" not in by["full"]
-    assert by["wo-gff"][-1] == "++profiles.demo.stage1.feature_source=per_gaussian"
-    assert by["wo-sem-opacity"][-1] == "++profiles.demo.stage1.semantic_opacity=false"
+    assert by["wo-gff"][-1] == "++profiles.demo.stage1.ablation.feature_source=per_gaussian"
+    assert by["wo-sem-opacity"][-1] == "++profiles.demo.stage1.ablation.semantic_opacity=false"
     assert by["entropy-0"][-1] == "++profiles.demo.stage2.lambda_entropy=0.0"
     assert by["wo-attention"][-1] == "++profiles.demo.stage2.decoder=mlp"
     assert {"entropy-0", "entropy-0p01", "wo-ld", "wo-codebook"} <= set(by)

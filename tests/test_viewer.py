@@ -20,6 +20,7 @@ from pipeline.preprocess.embedding import EmbedConfig
 from pipeline.query.answer import QueryConfig
 from pipeline.query.viewer import (
     LatestSlot,
+    QueryState,
     ViserCamera,
     camera_to_view,
     load_scene,
@@ -156,6 +157,21 @@ def test_text_is_encoded_only_when_it_changes(scene):
     assert q.n_encodes == n + 1
     with pytest.raises(ValueError):
         q.update(level="xl")
+
+
+def test_query_selection_level_starts_the_level_control():
+    """query.selection.level is what the viewer starts with (not silently "auto"); the control changes it."""
+    from types import SimpleNamespace
+
+    from pipeline.query.scores import Selection3DConfig
+
+    def state(level):
+        return QueryState(SimpleNamespace(cfg=QueryConfig(selection=Selection3DConfig(level=level))), ["s", "m", "l"])
+
+    assert state(None).level == "auto" and state(1).level == "m"
+    assert state(1).selection_config().level == 1 and state(None).selection_config().level is None
+    with pytest.raises(ValueError, match="only 3 levels"):
+        state(3)
 
 
 def test_latest_slot_drops_stale_poses():

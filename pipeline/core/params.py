@@ -1,10 +1,10 @@
 """Typed, validated parameters.
 
 `params.yaml` holds one namespace per stage (the paper's settings) plus `base` (seed, device), a `scenes:` map
-from scene name to a settings *profile*, and `profiles:` whose entries override stage namespaces per profile
-(`profiles.demo.stage1.iterations: 600`). DVC cannot merge dictionaries, so a stage reads exactly three keys:
-`base`, `<namespace>` and `profiles.<profile>.<namespace>`; dvc.yaml declares those same three keys for it, and a
-test checks that the two agree.
+from scene name to a settings *profile*, and `profiles:` whose entries override stage namespaces per profile,
+mapping by mapping (`profiles.demo.stage1.schedule.iterations: 600`). DVC cannot merge dictionaries, so a stage
+reads exactly three keys: `base`, `<namespace>` and `profiles.<profile>.<namespace>`; dvc.yaml declares those same
+three keys for it, and a test checks that the two agree.
 
 Every namespace is a frozen dataclass owned by the library code that uses it. `from_dict` turns YAML into that
 dataclass and rejects unknown keys and wrong types *before any work starts*, naming the key.
@@ -146,6 +146,15 @@ def from_dict(cls: type[T], data: Any, where: str) -> T:
     return obj
 
 
+def check(obj: T, where: str) -> T:
+    """A config built in Python (tests, benchmarks) through `from_dict`: the same type errors and validate() rules
+    as from params.yaml, named from `where`; returns the loader's copy (lists as tuples, ints as floats where a
+    float is declared)."""
+    if not dataclasses.is_dataclass(obj) or isinstance(obj, type):
+        raise TypeError(f"check expects a config dataclass instance, got {obj!r}")
+    return from_dict(type(obj), to_dict(obj), where)
+
+
 def to_dict(obj: Any) -> Any:
     """Plain JSON-able form of a config (recorded in every store's attributes)."""
     if dataclasses.is_dataclass(obj):
@@ -157,11 +166,12 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
+def deep_merge(base: dict, over: dict) -> dict:
+    """`over` on top of `base`, mapping by mapping (how a profile overrides a namespace)."""
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _deep_merge(out[k], v)
+            out[k] = deep_merge(out[k], v)
         else:
             out[k] = v
     return out
@@ -225,7 +235,7 @@ class ParamsFile:
         over = prof[namespace] or {}
         if not isinstance(over, dict):
             raise ParamError(f"{self.path}: profiles.{profile}.{namespace}: expected a mapping of settings")
-        return _deep_merge(base, over)
+        return deep_merge(base, over)
 
     def get(self, namespace: str, profile: str, cls: type[T]) -> T:
         return from_dict(cls, self.section(namespace, profile), f"{self.path.name}: {namespace}")

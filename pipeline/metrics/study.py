@@ -40,17 +40,17 @@ from pipeline.core.errors import InputError
 class Variant:
     name: str  # the DVC experiment name (a valid git ref component)
     label: str  # what the paper calls it
-    overrides: Mapping[str, object]  # "<namespace>.<key>" -> value, applied to profiles.<profile>.<namespace>
+    overrides: Mapping[str, object]  # "<namespace>.<key path>" -> value, applied to profiles.<profile>.<namespace>
 
 
 # The full method first; λ_entropy = 0.001 is the default, i.e. the full method row.
 VARIANTS: tuple[Variant, ...] = (
     Variant("full", "Full method (λ_entropy 0.001)", {}),
-    Variant("wo-ld", "w/o LD supervision (contrastive)", {"stage1.ld_supervision": "contrastive"}),
+    Variant("wo-ld", "w/o LD supervision (contrastive)", {"stage1.ablation.ld_supervision": "contrastive"}),
     Variant("wo-codebook", "w/o structured codebook (random init)", {"stage2.codebook_init": "random"}),
-    Variant("wo-gff", "w/o Gaussian Feature Field", {"stage1.feature_source": "per_gaussian"}),
+    Variant("wo-gff", "w/o Gaussian Feature Field", {"stage1.ablation.feature_source": "per_gaussian"}),
     Variant("wo-attention", "w/o attention (3-layer MLP)", {"stage2.decoder": "mlp"}),
-    Variant("wo-sem-opacity", "w/o semantic opacity", {"stage1.semantic_opacity": False}),
+    Variant("wo-sem-opacity", "w/o semantic opacity", {"stage1.ablation.semantic_opacity": False}),
     Variant("entropy-0", "λ_entropy = 0", {"stage2.lambda_entropy": 0.0}),
     Variant("entropy-0p01", "λ_entropy = 0.01", {"stage2.lambda_entropy": 0.01}),
 )

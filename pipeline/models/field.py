@@ -139,7 +139,7 @@ class GaussianFeatureField(nn.Module):
 
 
 class PerGaussianFeatures(nn.Module):
-    """Stand-in for the field in the "w/o Gaussian Feature Field" ablation (stage1.feature_source =
+    """Stand-in for the field in the "w/o Gaussian Feature Field" ablation (stage1.ablation.feature_source =
     per_gaussian): the LD features are an independent learnable tensor `ld_features` [N, L, d] in the Gaussian
     ParameterDict (so densification keeps it in step), and this module owns no weights. It only records L and d,
     so code that takes "a field" (`render_ld`, `gaussian_ld_features`) dispatches on its type and reads the

@@ -22,7 +22,7 @@ from pipeline.core.progress import log
 SH_C0 = 0.28209479177387814
 GAUSSIAN_KEYS = ("means", "quats", "scales", "opacities", "sh0", "shN", "sem_opacities")
 # Per-Gaussian tensors present only in some configurations: ld_features [N, L, d] (the "w/o GFF" ablation's
-# independent LD feature per Gaussian, stage1.feature_source = per_gaussian).
+# independent LD feature per Gaussian, stage1.ablation.feature_source = per_gaussian).
 OPTIONAL_KEYS = ("ld_features",)
 
 
@@ -119,8 +119,8 @@ def bound_extent(points_xyz: np.ndarray, points_rgb: np.ndarray, w2c: np.ndarray
     msg = (f"{int(far.sum())} of {len(xyz)} sparse points lie beyond {bound:.3g} ({limit:g} x the scene scale) "
            f"from the cameras' centre (the farthest at {float(dist.max()):.3g})")
     if frozen:
-        raise InputError(f"views.zarr points_xyz: {msg}; with stage1.frozen_points every point is a Gaussian, so "
-                         "remove them from the model")
+        raise InputError(f"views.zarr points_xyz: {msg}; with stage1.appearance.frozen_points every point is a "
+                         "Gaussian, so remove them from the model")
     log(f"stage1: warning: {msg}; dropped")
     return np.asarray(points_xyz)[~far], np.asarray(points_rgb)[~far]
 
@@ -139,7 +139,8 @@ def initial_points(points_xyz: np.ndarray, points_rgb: np.ndarray, K: np.ndarray
         return (np.asarray(points_xyz, np.float32), np.asarray(points_rgb, np.float32) / 255.0)
     if n_random <= 0:
         raise InputError("views.zarr points_xyz: the model has no sparse points (within the scene's extent); set "
-                         "stage1.random_init_points (e.g. 100000) to start from random Gaussians in the view frusta")
+                         "stage1.appearance.random_init_points (e.g. 100000) to start from random Gaussians in the "
+                         "view frusta")
     near, far = depth_range
     log(f"stage1: no sparse points; initialising {n_random} random Gaussians uniformly in the {len(K)} "
         f"view frusta, depth [{near:.3g}, {far:.3g}]")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -37,7 +37,7 @@ def make_segmenter(cfg: SegmentConfig, scene_dir: Path, device):
         return OracleSegmenter(scene_dir / "oracle" / "masks", levels=cfg.levels)
     from pipeline.preprocess.encoders.sam import SamSegmenter
 
-    return SamSegmenter(replace(cfg.sam, levels=cfg.levels), device=device)
+    return SamSegmenter(cfg.sam, device=device, levels=cfg.levels)
 
 
 def segmenter_inputs(cfg: SegmentConfig, scene_dir: Path) -> list[Path]:

@@ -150,7 +150,10 @@ class QueryState:
         self.sq, self.levels = sq, list(levels)
         base = sq.cfg.selection
         self.threshold_name = "gap" if base.rule == "gap" else "tau"
-        self.text, self.level, self.threshold = "", "auto", float(getattr(base, self.threshold_name))
+        if base.level is not None and base.level >= len(self.levels):
+            raise ValueError(f"Selection3DConfig.level {base.level} but only {len(self.levels)} levels")
+        level = "auto" if base.level is None else self.levels[base.level]  # query.selection.level starts the control
+        self.text, self.level, self.threshold = "", level, float(getattr(base, self.threshold_name))
         self.n_encodes = 0
         self._pos: torch.Tensor | None = None  # [1, D] unit text embedding of self.text
         self.answer: Answer | None = None
@@ -360,7 +363,7 @@ def serve(scene: LoadedScene, host: str, port: int, title: str, stop: threading.
         gui.add_markdown(f"CPU: rendering at reduced resolution (long side {core.max_side} px)")
     text = gui.add_text("Query", "", hint="free text, e.g. white plate")
     mode = gui.add_dropdown("Display", MODES, initial_value=MODES[1])
-    levels = gui.add_dropdown("Level", ("auto", *core.query.levels), initial_value="auto")
+    levels = gui.add_dropdown("Level", ("auto", *core.query.levels), initial_value=core.query.level)
     thr = gui.add_slider(f"Threshold ({core.query.threshold_name})", 0.01, 0.99, 0.01,
                          initial_value=round(core.query.threshold, 2))
     status = gui.add_markdown("type a query")

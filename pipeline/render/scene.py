@@ -82,7 +82,7 @@ def render_ld(gaussians: Mapping[str, Tensor], field: GaussianFeatureField | Per
     its stored sem_opacities are a copy of the opacities). Gradients flow if the caller has them enabled (wrap
     in torch.no_grad() for inference); with_alpha: also the accumulated semantic alpha [C, H, W, 1]. visible_only=True evaluates the field on `footprint_mask`'s Gaussians
     only (the same map; visible_only=False is the obvious path the tests compare it with); None = on CPU only,
-    where it pays (on CUDA the sync and gathers cost more than the bf16 MLP saves; Stage1Config.field_visible_only).
+    where it pays (on CUDA the sync and gathers cost more than the bf16 MLP saves; Stage1Config.field.visible_only).
     """
     if visible_only is None:
         visible_only = gaussians["means"].device.type == "cpu"

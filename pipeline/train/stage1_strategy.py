@@ -10,13 +10,13 @@ also reset, doing it twice changes nothing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import torch
 from gsplat.strategy import DefaultStrategy
 from gsplat.strategy.ops import reset_opa
 
-from pipeline.train.stage1_config import Stage1Config
+from pipeline.train.stage1_config import DensifyConfig
 
 
 @dataclass
@@ -29,15 +29,9 @@ class Stage1Strategy(DefaultStrategy):
             reset_opa(params=params, optimizers=optimizers, state=state, value=self.prune_opa * 2.0)
 
 
-def make_strategy(cfg: Stage1Config) -> Stage1Strategy:
-    return Stage1Strategy(
-        prune_opa=cfg.prune_opa, grow_grad2d=cfg.grow_grad2d, grow_scale3d=cfg.grow_scale3d,
-        grow_scale2d=cfg.grow_scale2d, prune_scale3d=cfg.prune_scale3d, prune_scale2d=cfg.prune_scale2d,
-        refine_scale2d_stop_iter=cfg.refine_scale2d_stop_iter, refine_start_iter=cfg.refine_start,
-        refine_stop_iter=cfg.densify_until, reset_every=cfg.reset_every, refine_every=cfg.refine_every,
-        pause_refine_after_reset=cfg.pause_refine_after_reset, absgrad=cfg.absgrad,
-        revised_opacity=cfg.revised_opacity, verbose=False, fix_opacity_reset=cfg.fix_opacity_reset,
-    )  # fmt: skip
+def make_strategy(cfg: DensifyConfig) -> Stage1Strategy:
+    """The strategy of `stage1.densify`, whose fields are DefaultStrategy's (plus fix_opacity_reset)."""
+    return Stage1Strategy(**asdict(cfg), verbose=False)
 
 
 def strategy_state_to_tensors(state: dict) -> dict:

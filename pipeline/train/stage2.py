@@ -32,8 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pipeline.core.atomic import save_torch_atomic
 from pipeline.core.errors import InputError, ParamError, TrainingError
+from pipeline.core.params import check
 from pipeline.core.progress import Progress, log
 from pipeline.models.attention import (
     CodebookAttention,
@@ -45,12 +45,15 @@ from pipeline.models.attention import (
 )
 from pipeline.models.field import GaussianFeatureField, PerGaussianFeatures
 from pipeline.render.scene import gaussian_ld_features, render_ld, render_ld_levels
+from pipeline.train.checkpoint import load_checkpoint, save_checkpoint
 
 CKPT_VERSION = 1
 
 
 @dataclass(frozen=True)
 class Stage2Config:
+    """The `stage2` namespace. The seed is base.seed, given to train_stage2 (one seed for every stage)."""
+
     iterations: int = 10000
     n_pixels: int = 32768             # sampled masked pixels per iteration (paper: ~32k)
     d_h: int = 128
@@ -63,14 +66,13 @@ class Stage2Config:
     mlp_hidden: int = 256
     pool_per_view: int = 65536        # masked pixels kept per view in the training pool (PixelPoolBuilder)
     usage_pixels: int = 262144        # pool pixels scored at the end for the usage histogram / final cos
-    seed: int = 0
     log_every: int = 100
     ckpt_every: int = 1000            # must be a multiple of log_every
     cuda_graph: bool = True           # on CUDA, replay each iteration from a captured CUDA graph (see _Iteration)
 
     def validate(self) -> None:
-        if not isinstance(self.cuda_graph, bool):
-            raise ParamError(f"cuda_graph: must be a boolean, got {self.cuda_graph!r}")
+        """Ranges and rules between fields (the loader, or `check` for a config built in Python, has checked
+        the types and Literal choices)."""
         for name in ("iterations", "n_pixels", "d_h", "mlp_hidden", "pool_per_view", "usage_pixels",
                      "log_every", "ckpt_every"):
             if getattr(self, name) < 1:
@@ -81,12 +83,6 @@ class Stage2Config:
                 raise ParamError(f"{name}: must be a positive number, got {v}")
         if not (self.lambda_entropy >= 0.0 and np.isfinite(self.lambda_entropy)):
             raise ParamError(f"lambda_entropy: must be >= 0, got {self.lambda_entropy}")
-        if self.codebook_init not in ("kmeans", "random"):
-            raise ParamError(f"codebook_init: expected 'kmeans' or 'random', got {self.codebook_init!r}")
-        if self.attention_init not in ("centroids", "random"):
-            raise ParamError(f"attention_init: expected 'centroids' or 'random', got {self.attention_init!r}")
-        if self.decoder not in ("attention", "mlp"):
-            raise ParamError(f"decoder: expected 'attention' or 'mlp', got {self.decoder!r}")
         if self.ckpt_every % self.log_every:
             raise ParamError(f"ckpt_every: must be a multiple of log_every ({self.log_every}), got {self.ckpt_every}")
 
@@ -247,10 +243,12 @@ class Stage2Result:
 _TERMS = ("cos", "l1", "entropy")   # window columns 0..2 are these terms, 3 the loss
 
 
-def config_hash(cfg: Stage2Config, level: Stage2Level, features: np.ndarray, codebook: np.ndarray) -> str:
-    """What determines the trajectory: settings (not iterations / logging cadence) and the exact data."""
+def config_hash(cfg: Stage2Config, seed: int, level: Stage2Level, features: np.ndarray, codebook: np.ndarray
+                ) -> str:
+    """What determines the trajectory: settings (not iterations / logging cadence), the seed and the exact data."""
     keep = {k: v for k, v in asdict(cfg).items() if k not in ("iterations", "log_every", "ckpt_every",
                                                               "usage_pixels", "cuda_graph")}
+    keep["seed"] = seed
     h = hashlib.sha256(json.dumps({"v": CKPT_VERSION, "cfg": keep, "level": level.name}, sort_keys=True).encode())
     for a in (level.ld, level.row, features, codebook):
         h.update(str((a.dtype.str, a.shape)).encode())
@@ -362,10 +360,6 @@ class _Iteration:
             torch.cuda.synchronize(self.ld.device)
 
 
-def _save_atomic(obj: dict, path: Path) -> None:
-    save_torch_atomic(obj, path, "stage-2 checkpoint")
-
-
 def _losses(module: Decoder, m: Tensor, target: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
     """Per-batch terms (1 - cos) mean, L1 mean over channels, entropy; and A. The obvious reference of
     `_losses_fast`."""
@@ -396,8 +390,8 @@ def _losses_fast(module: Decoder, m: Tensor, target: Tensor, target_norm: Tensor
 
 
 def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarray, cfg: Stage2Config,
-                 device: torch.device, ckpt_dir: Path | None, hashes: str) -> Stage2LevelResult:
-    seed = cfg.seed + 1009 * li
+                 seed: int, device: torch.device, ckpt_dir: Path | None, hashes: str) -> Stage2LevelResult:
+    """One level's decoder; `seed` is this level's (train_stage2: the run's seed + 1009 x level index)."""
     d, D = level.ld.shape[1], feats.shape[1]
     module = _build(cfg, d, D, codebook, seed).to(device).train()
     ld = torch.from_numpy(level.ld).to(device)                                     # [P, d] fp16
@@ -410,20 +404,9 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
     gen = torch.Generator(device=device).manual_seed(seed)
     step, curve_rows = 0, []
     ckpt = ckpt_dir / f"stage2_{level.name}.pt" if ckpt_dir is not None else None
-    if ckpt is not None and ckpt.exists():
-        try:
-            st = torch.load(ckpt, map_location="cpu", weights_only=True)
-            if not isinstance(st, dict):
-                raise TypeError(f"a {type(st).__name__}, not a checkpoint dict")
-        except Exception as e:  # truncated or foreign: say so and start this level afresh (never block a rerun)
-            log(f"[stage2:{level.name}] {ckpt}: unreadable checkpoint ({type(e).__name__}: "
-                f"{str(e).splitlines()[0][:120] if str(e) else ''}); starting fresh")
-            st = None
-        if st is None:
-            pass
-        elif st.get("config_hash") != hashes:
-            log(f"[stage2:{level.name}] checkpoint {ckpt} is from other settings/data: starting fresh")
-        elif int(st["step"]) > cfg.iterations:
+    st = load_checkpoint(ckpt, hashes, f"[stage2:{level.name}]") if ckpt is not None else None
+    if st is not None:
+        if int(st["step"]) > cfg.iterations:
             log(f"[stage2:{level.name}] checkpoint {ckpt} is past {cfg.iterations} iterations: starting fresh")
         else:
             module.load_state_dict(st["module"])
@@ -459,11 +442,10 @@ def _train_level(li: int, level: Stage2Level, feats: Tensor, codebook: np.ndarra
                 flush(done)
                 prog.update(done - prog.n - start, loss=curve_rows[-1][1], cos=curve_rows[-1][4])
             if ckpt is not None and (done % cfg.ckpt_every == 0 or done == cfg.iterations):
-                ckpt.parent.mkdir(parents=True, exist_ok=True)
-                _save_atomic({"config_hash": hashes, "step": done,
-                              "module": {k: v.detach().cpu() for k, v in module.state_dict().items()},
-                              "optim": _cpu_state(opt.state_dict()), "rng": gen.get_state(),
-                              "curves": torch.tensor(curve_rows, dtype=torch.float64).reshape(-1, 5)}, ckpt)
+                save_checkpoint(ckpt, hashes, {
+                    "step": done, "module": {k: v.detach().cpu() for k, v in module.state_dict().items()},
+                    "optim": _cpu_state(opt.state_dict()), "rng": gen.get_state(),
+                    "curves": torch.tensor(curve_rows, dtype=torch.float64).reshape(-1, 5)}, "stage-2 checkpoint")
 
     module.eval()
     usage, final_cos, final_ent = _usage(module, ld, row, feats, codebook, cfg, seed)
@@ -509,15 +491,15 @@ def _usage(module: Decoder, ld: Tensor, row: Tensor, feats: Tensor, codebook: np
 
 
 def train_stage2(data: Stage2Data, cfg: Stage2Config, device: str | torch.device = "cpu",
-                 ckpt_dir: str | Path | None = None) -> Stage2Result:
-    """Train one decoder per level (levels in order, each with seed cfg.seed + 1009 * index)."""
-    cfg.validate()
+                 ckpt_dir: str | Path | None = None, *, seed: int = 0) -> Stage2Result:
+    """Train one decoder per level (levels in order, each with seed `seed` + 1009 * index)."""
+    cfg = check(cfg, "stage2")
     data.validate()
     device = torch.device(device)
     feats = torch.from_numpy(data.features).to(device)                              # [R, D]
     out = []
     for li, level in enumerate(data.levels):
-        h = config_hash(cfg, level, data.features, data.codebook)
-        out.append(_train_level(li, level, feats, data.codebook, cfg, device,
+        h = config_hash(cfg, seed, level, data.features, data.codebook)
+        out.append(_train_level(li, level, feats, data.codebook, cfg, seed + 1009 * li, device,
                                 Path(ckpt_dir) if ckpt_dir is not None else None, h))
     return Stage2Result(tuple(out))

@@ -55,16 +55,16 @@ def test_tiny_sam_end_to_end_level_structure():
 
 
 def test_nothing_passes_gives_empty_levels():
-    st = SamSettings(points_per_side=4, points_per_batch=8, pred_iou_thresh=1e9, levels=("default", "s", "m", "l"))
-    vm = SamSegmenter(st, sam=tiny_sam(), device="cpu").segment(_image(), "x")
+    st = SamSettings(points_per_side=4, points_per_batch=8, pred_iou_thresh=1e9)
+    vm = SamSegmenter(st, sam=tiny_sam(), device="cpu", levels=("default", "s", "m", "l")).segment(_image(), "x")
     assert list(vm.levels) == list(LEVELS)
     for lv in vm.levels.values():
         assert len(lv) == 0 and lv.masks.shape == (0, H, W)
         assert (segmap(lv) == -1).all()
     # masks that pass SAM but fail LangSplat's score threshold: also empty, no IndexError
     st = SamSettings(points_per_side=4, points_per_batch=8, pred_iou_thresh=0.0, stability_score_thresh=0.0,
-                     min_mask_region_area=10, nms_score=1e9, levels=("s", "l"))
-    vm = SamSegmenter(st, sam=tiny_sam(), device="cpu").segment(_image(), "x")
+                     min_mask_region_area=10, nms_score=1e9)
+    vm = SamSegmenter(st, sam=tiny_sam(), device="cpu", levels=("s", "l")).segment(_image(), "x")
     assert list(vm.levels) == ["s", "l"] and all(len(lv) == 0 for lv in vm.levels.values())
 
 
@@ -173,7 +173,7 @@ def test_settings_validation():
     with pytest.raises(ParamError, match="model_type"):
         SamSettings(model_type="vit_x")
     with pytest.raises(ParamError, match="levels"):
-        SamSettings(levels=("s", "xl"))
+        SamSegmenter(SamSettings(), sam=tiny_sam(), device="cpu", levels=("s", "xl"))
     with pytest.raises(ParamError, match="points_per_side"):
         SamSettings(points_per_side=0)
 

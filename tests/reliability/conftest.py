@@ -44,7 +44,8 @@ def tiny_doc() -> dict:
     """params.yaml of the tiny project: the repo's structure (every namespace, scenes, synth, profiles)."""
     empty = {ns: {} for ns in NAMESPACES}
     mini = copy.deepcopy(empty)
-    mini["stage1"] = {"iterations": 10, "feature_start": 5, "densify_until": 5, "ckpt_every": 5}
+    mini["stage1"] = {"schedule": {"iterations": 10, "feature_start": 5, "ckpt_every": 5},
+                      "densify": {"refine_stop_iter": 5}}
     mini["stage2"] = {"iterations": 10}
     holdout2 = copy.deepcopy(empty)  # another train/eval split: a views.zarr with other bytes
     holdout2["import"] = {"holdout_every": 2}
@@ -57,9 +58,10 @@ def tiny_doc() -> dict:
         "embed": {"backend": "oracle", "oracle_dim": 512, "oracle_noise": 0.3},
         "pca": {"dim": 16},
         "codebook": {"k_min": 4, "k_max": 8, "n_init": 2, "max_iter": 50, "silhouette_sample": 10000},
-        "stage1": {"iterations": 30, "feature_start": 12, "densify_until": 15, "refine_start": 4,
-                   "refine_every": 4, "reset_every": 100000, "sh_degree": 1, "sh_degree_interval": 10,
-                   "log_every": 6, "ckpt_every": 6},
+        "stage1": {"schedule": {"iterations": 30, "feature_start": 12, "log_every": 6, "ckpt_every": 6},
+                   "densify": {"refine_stop_iter": 15, "refine_start_iter": 4, "refine_every": 4,
+                               "reset_every": 100000},
+                   "appearance": {"sh_degree": 1, "sh_degree_interval": 10}},
         "stage2": {"iterations": 30, "n_pixels": 1024, "pool_per_view": 2048, "usage_pixels": 4096,
                    "log_every": 10, "ckpt_every": 10},
         "query": {},
@@ -255,7 +257,7 @@ if kind == "item_save":
     after(resume.ItemCheckpoints, "save")
 elif kind == "stage2_ckpt":
     from pipeline.train import stage2
-    after(stage2, "_save_atomic")
+    after(stage2, "save_checkpoint")
 elif kind == "store_write":
     from pipeline.core import store
     after(store.StoreWriter, "write")

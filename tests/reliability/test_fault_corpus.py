@@ -191,7 +191,7 @@ def case_zero_point_model_is_refused_unless_random_init_is_asked(reference, tmp_
     _edit_points(root, _no_points)
     (_scene(root) / "oracle" / "point_labels.npy").unlink()  # the ground truth of the 400 points it no longer has
     ok(cli(root, "import", SCENE))  # the reader accepts it; stage 1 decides
-    one_line(cli(root, "stage1", SCENE), 1, "points_xyz", "no sparse points", "stage1.random_init_points")
+    one_line(cli(root, "stage1", SCENE), 1, "points_xyz", "no sparse points", "stage1.appearance.random_init_points")
     assert snapshot(root)["store:stage1"] == reference.snap["store:stage1"]
 
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.train.stage1_config import Stage1Data
+from pipeline.core.params import deep_merge, from_dict
+from pipeline.train.stage1_config import Stage1Config, Stage1Data
 
 
 @pytest.fixture()
@@ -22,6 +23,15 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+def stage1_cfg(*layers: dict, **groups: dict) -> Stage1Config:
+    """A Stage1Config built as params.yaml's `stage1:` is (from_dict: types and ranges checked), from nested
+    mappings ({"schedule": {"iterations": 8}, ...}); each layer, then `groups`, overrides the ones before."""
+    merged: dict = {}
+    for layer in (*layers, groups):
+        merged = deep_merge(merged, layer)
+    return from_dict(Stage1Config, merged, "stage1")
+
 
 SPHERES = np.array([[0.0, 0.0, 0.0, 0.45], [0.75, 0.35, 0.1, 0.3], [-0.6, 0.55, -0.05, 0.33],
                     [0.1, -0.75, 0.15, 0.35]])  # x, y, z, radius

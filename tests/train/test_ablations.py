@@ -16,8 +16,8 @@ from pipeline.models.trained import load_stage1_model
 from pipeline.render import rasterize
 from pipeline.render.scene import gaussian_ld_features, render_features, render_ld
 from pipeline.train.losses import mask_contrastive_loss, mask_contrastive_loss_reference
-from pipeline.train.stage1 import Stage1Config, train_stage1
-from tests.train import one_thread  # noqa: F401 (fixture)
+from pipeline.train.stage1 import train_stage1
+from tests.train import one_thread, stage1_cfg  # noqa: F401 (fixture)
 from tests.train.test_stage1 import CPU, make_trainer, tiny_cfg, tiny_scene
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -40,14 +40,19 @@ def _differs(a, b) -> bool:
 
 
 # densification on (grow_grad2d tiny) so every per-Gaussian tensor goes through duplicate/split/prune
-CFG = dict(iterations=10, feature_start=4, densify_until=10, grow_grad2d=1e-6)
+CFG = {"schedule": {"iterations": 10, "feature_start": 4}, "densify": {"refine_stop_iter": 10, "grow_grad2d": 1e-6}}
+
+
+def _cfg(**ablation):
+    """CFG on the tiny test config, with these ablation settings."""
+    return tiny_cfg(**CFG, ablation=ablation)
 
 
 def test_defaults_are_the_full_method_bitwise():
     data = tiny_scene()
-    default = train_stage1(data, tiny_cfg(**CFG), CPU, backend="torch")
-    explicit = train_stage1(data, tiny_cfg(**CFG, ld_supervision="ld", feature_source="field",
-                                           semantic_opacity=True), CPU, backend="torch")
+    default = train_stage1(data, _cfg(), CPU, backend="torch")
+    explicit = train_stage1(data, _cfg(ld_supervision="ld", feature_source="field", semantic_opacity=True), CPU,
+                            backend="torch")
     _assert_same(default, explicit)
     assert "ld_features" not in default.gaussians and default.field_state
     assert not np.array_equal(default.gaussians["sem_opacities"], default.gaussians["opacities"])
@@ -59,8 +64,8 @@ def test_defaults_are_the_full_method_bitwise():
 def test_switch_validation_names_the_field(field, value):
     from pipeline.core.errors import ParamError
 
-    with pytest.raises(ParamError, match=f"stage1.{field}"):
-        Stage1Config(**{field: value}).validate()
+    with pytest.raises(ParamError, match=rf"^stage1\.ablation\.{field}"):
+        stage1_cfg({"ablation": {field: value}})
 
 
 # ----- w/o Gaussian Feature Field ----------------------------------------------------------------------
@@ -70,7 +75,7 @@ def test_per_gaussian_features_replace_the_field(tmp_path):
     from pipeline.models.trained import load_stage1
 
     data = tiny_scene()
-    cfg = tiny_cfg(**CFG, feature_source="per_gaussian")
+    cfg = _cfg(feature_source="per_gaussian")
     tr = make_trainer(data, cfg)
     assert isinstance(tr.field, PerGaussianFeatures) and not list(tr.field.parameters())
     assert "ld_features" in tr.optimizers and tr.field_optimizer is None
@@ -79,13 +84,13 @@ def test_per_gaussian_features_replace_the_field(tmp_path):
     g = res.gaussians
     n = len(g["means"])
     assert n > len(init)  # densified, and ld_features kept in step
-    assert g["ld_features"].shape == (n, len(cfg.levels), cfg.ld_dim)
+    assert g["ld_features"].shape == (n, len(cfg.field.levels), cfg.field.ld_dim)
     assert res.field_state == {}  # no field weights
     assert not np.allclose(g["ld_features"][:len(init)], init.numpy())  # they trained
     assert np.isfinite(res.metrics["ld_cos"])
     # stored form: an ld_features array and no field.* arrays; the loader dispatches on it
     with StoreWriter(tmp_path / "stage1.zarr", STAGE1, stage="stage1", params={},
-                     attrs={"scene": "t", "levels": list(cfg.levels), "scene_scale": res.scene_scale}) as w:
+                     attrs={"scene": "t", "levels": list(cfg.field.levels), "scene_scale": res.scene_scale}) as w:
         for k, a in g.items():
             w.write(k, a)
     model = load_stage1(tmp_path / "stage1.zarr", CPU)
@@ -103,8 +108,8 @@ def test_loader_rejects_both_feature_sources():
     from pipeline.core.errors import InputError
 
     data = tiny_scene()
-    res = train_stage1(data, tiny_cfg(iterations=5, feature_start=3, feature_source="per_gaussian"), CPU,
-                       backend="torch")
+    res = train_stage1(data, tiny_cfg(schedule={"iterations": 5, "feature_start": 3},
+                                      ablation={"feature_source": "per_gaussian"}), CPU, backend="torch")
     field = GaussianFeatureField(3, 16, 3, 3, 16).state_arrays()
     with pytest.raises(InputError, match="ld_features"):
         load_stage1_model(res.gaussians, field, CPU)
@@ -131,25 +136,26 @@ def test_contrastive_loss_matches_reference_and_orders():
 def test_contrastive_never_reads_the_codes():
     data = tiny_scene()
     fake = dataclasses.replace(data, codes=np.random.default_rng(5).normal(size=data.codes.shape).astype(np.float32))
-    cfg = tiny_cfg(**CFG, ld_supervision="contrastive", contrastive_pixels=256)
+    cfg = _cfg(ld_supervision="contrastive", contrastive_pixels=256)
     a = train_stage1(data, cfg, CPU, backend="torch")
     b = train_stage1(fake, cfg, CPU, backend="torch")
     _assert_same(a, b)  # the codes play no part
-    ld = dataclasses.replace(cfg, ld_supervision="ld")
+    ld = _cfg(ld_supervision="ld", contrastive_pixels=256)
     assert _differs(train_stage1(data, ld, CPU, backend="torch"), train_stage1(fake, ld, CPU, backend="torch"))
     assert _differs(a, train_stage1(data, ld, CPU, backend="torch"))  # and it is a different loss
-    joint = [c for c in a.curves if c["step"] > cfg.feature_start]
+    joint = [c for c in a.curves if c["step"] > cfg.schedule.feature_start]
     assert joint and all(np.isfinite(c["l_ld"]) and c["l_ld"] > 0 for c in joint)
 
 
 # ----- w/o semantic opacity ----------------------------------------------------------------------------
 def test_without_semantic_opacity_renders_with_appearance_opacity():
     data = tiny_scene()
-    cfg = tiny_cfg(**CFG, semantic_opacity=False)
+    cfg = _cfg(semantic_opacity=False)
+    start = cfg.schedule.feature_start
     tr = make_trainer(data, cfg)
-    for step in range(cfg.feature_start):
+    for step in range(start):
         tr.train_step(step)
-    cams = tr.schedule[cfg.feature_start]
+    cams = tr.schedule[start]
     tr.field.set_bounds(tr.params["means"])
     with torch.no_grad():
         got = tr.render_ld(cams, 1)
@@ -160,7 +166,7 @@ def test_without_semantic_opacity_renders_with_appearance_opacity():
                               backend="torch")
     torch.testing.assert_close(got, ref, rtol=0, atol=0)
     sem0 = tr.params["sem_opacities"].detach().clone()
-    tr.train_step(cfg.feature_start)  # a joint step
+    tr.train_step(start)  # a joint step
     assert "sem_opacities" not in tr.optimizers and tr.params["sem_opacities"].grad is None
     assert tr.params["opacities"].requires_grad
     if len(sem0) == tr.n_gaussians:
@@ -168,8 +174,8 @@ def test_without_semantic_opacity_renders_with_appearance_opacity():
     res = train_stage1(data, cfg, CPU, backend="torch")
     np.testing.assert_array_equal(res.gaussians["sem_opacities"], res.gaussians["opacities"])  # stored form
     # the full method does learn alpha^s (so this test can fail)
-    full = make_trainer(data, tiny_cfg(**CFG))
-    for step in range(cfg.feature_start + 1):
+    full = make_trainer(data, _cfg())
+    for step in range(start + 1):
         full.train_step(step)
     assert "sem_opacities" in full.optimizers
     assert full.optimizers["sem_opacities"].state[full.params["sem_opacities"]]["exp_avg"].abs().sum() > 0
@@ -182,8 +188,8 @@ def test_all_switches_resume_bitwise(tmp_path):
     from tests.train.test_stage1_resume import assert_same, cfg, scene
 
     data = scene()
-    c = cfg(ld_supervision="contrastive", feature_source="per_gaussian", semantic_opacity=False,
-            contrastive_pixels=128)
+    c = cfg(ablation={"ld_supervision": "contrastive", "feature_source": "per_gaussian", "semantic_opacity": False,
+                      "contrastive_pixels": 128})
     whole = train_stage1(data, c, CPU, backend="torch")
     train_stage1(data, c, CPU, tmp_path, backend="torch", stop_at=9)
     resumed = train_stage1(data, c, CPU, tmp_path, backend="torch")
@@ -202,13 +208,13 @@ def test_gpu_each_switch_trains(switch):
     if not torch.cuda.is_available():
         pytest.skip("needs CUDA")
     data = make_scene()
-    cfg = dataclasses.replace(synth_cfg(300), **switch)
+    cfg = synth_cfg(300, ablation=switch)
     res = train_stage1(data, cfg, torch.device("cuda"))  # backend auto -> gsplat
     m = res.metrics
     print("gpu ablation", switch or "full", {k: round(v, 4) for k, v in m.items()})
     assert m["psnr"] > 22.0 and np.isfinite(m["ld_cos"])
     n = len(res.gaussians["means"])
     assert n > len(data.points_xyz) and all(len(a) == n for a in res.gaussians.values())
-    assert ("ld_features" in res.gaussians) == (cfg.feature_source == "per_gaussian")
-    if cfg.ld_supervision == "ld":
+    assert ("ld_features" in res.gaussians) == (cfg.ablation.feature_source == "per_gaussian")
+    if cfg.ablation.ld_supervision == "ld":
         assert m["ld_cos"] > 0.6

@@ -17,11 +17,12 @@ pytestmark = [pytest.mark.usefixtures("one_thread"),
               pytest.mark.skipif(not INTERPRET, reason="CPU tensors need Triton's interpreter (no CUDA here)")]
 
 
-def _run(joint_render: str, **kw):
+def _run(joint_render: str, semantic_opacity: bool):
     data = make_scene(n_views=5, W=20, H=15, eval_idx=(2,), n_points=12)
-    cfg = tiny_cfg(iterations=8, feature_start=4, joint_render=joint_render, **kw)
+    cfg = tiny_cfg(schedule={"iterations": 8, "feature_start": 4}, field={"joint_render": joint_render},
+                   ablation={"semantic_opacity": semantic_opacity})
     tr = make_trainer(data, cfg)
-    stats = [tr.train_step(s) for s in range(cfg.iterations)]
+    stats = [tr.train_step(s) for s in range(cfg.schedule.iterations)]
     return stats, {k: v.detach().clone() for k, v in tr.params.items()}
 
 
@@ -41,8 +42,8 @@ def test_fused_joint_steps_follow_two_passes(semantic_opacity: bool) -> None:
 
 
 def test_joint_render_is_validated() -> None:
-    with pytest.raises(ParamError, match="joint_render"):
-        tiny_cfg(joint_render="three_pass").validate()
+    with pytest.raises(ParamError, match=r"stage1\.field\.joint_render"):
+        tiny_cfg(field={"joint_render": "three_pass"})
 
 
 @pytest.mark.gpu
@@ -54,10 +55,11 @@ def test_fused_joint_steps_follow_two_gsplat_passes_on_cuda() -> None:
     runs = {}
     for jr in ("two_pass", "fused"):
         data = make_scene(n_views=5, W=40, H=30, eval_idx=(2,), n_points=12)
-        cfg = tiny_cfg(iterations=10, feature_start=4, joint_render=jr, random_init_points=400)
-        torch.manual_seed(cfg.seed)
-        tr = Stage1Trainer(data.validate(cfg), cfg.validate(), torch.device("cuda"), backend="gsplat")
-        runs[jr] = [tr.train_step(s) for s in range(cfg.iterations)]
+        cfg = tiny_cfg(schedule={"iterations": 10, "feature_start": 4}, field={"joint_render": jr},
+                       appearance={"random_init_points": 400})
+        torch.manual_seed(0)
+        tr = Stage1Trainer(data.validate(cfg), cfg, torch.device("cuda"), backend="gsplat")
+        runs[jr] = [tr.train_step(s) for s in range(cfg.schedule.iterations)]
     for a, b in zip(runs["fused"], runs["two_pass"]):
         print(f"loss {float(a.loss):.6f} vs {float(b.loss):.6f}")
         torch.testing.assert_close(a.loss, b.loss, rtol=1e-3, atol=1e-5)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -27,15 +25,16 @@ def test_gpu_synthetic_scene_trains_to_threshold():
 def test_gpu_nan_is_reported_with_its_first_iteration():
     data = make_scene(n_views=5, W=20, H=15, eval_idx=(2,), n_points=12)
     data = dataclasses.replace(data, codes=np.full_like(data.codes, np.nan))
-    cfg = synth_cfg(12)
-    cfg = dataclasses.replace(cfg, feature_start=5, refine_start=100, log_every=4, eval_every=0)
+    cfg = synth_cfg(12, schedule={"feature_start": 5, "log_every": 4, "eval_every": 0},
+                    densify={"refine_start_iter": 100})
     with pytest.raises(TrainingError, match=r"l_ld.*iteration 5"):  # found at the log step 8, names 5
         train_stage1(data, cfg, CUDA)
 
 
 def test_gpu_resume_counts_only_new_work(tmp_path):
     data = make_scene(n_views=5, W=20, H=15, eval_idx=(2,), n_points=12)
-    cfg = dataclasses.replace(synth_cfg(20), refine_start=4, refine_every=4, ckpt_every=5, eval_every=0)
+    cfg = synth_cfg(20, schedule={"ckpt_every": 5, "eval_every": 0},
+                    densify={"refine_start_iter": 4, "refine_every": 4})
     a = train_stage1(data, cfg, CUDA, ckpt_dir=tmp_path, stop_at=12)
     b = train_stage1(data, cfg, CUDA, ckpt_dir=tmp_path)
     assert (a.work_done, b.work_done, b.iterations_done) == (12, 8, 20)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pipeline.train.stage1 import CKPT_NAME, Stage1Config, train_stage1
-from tests.train import make_scene, one_thread  # noqa: F401 (fixture)
+from tests.train import make_scene, one_thread, stage1_cfg  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -20,14 +20,16 @@ def scene():
     return make_scene(n_views=5, W=20, H=15, eval_idx=(2,), n_points=12)
 
 
-def cfg(**kw) -> Stage1Config:
-    # the resume point (9 of 15, 60 %) lies inside densification (refines at 3, 6, 9; until 11) and inside the
-    # joint phase (from 6), with two views per batch
-    base = dict(iterations=15, feature_start=6, densify_until=11, refine_start=2, refine_every=3,
-                grow_grad2d=5e-3, reset_every=10, sh_degree=1, sh_degree_interval=5, pe_freqs=3,
-                field_width=16, log_every=3, ckpt_every=4, batch_size=2)
-    base.update(kw)
-    return Stage1Config(**base)
+# the resume point (9 of 15, 60 %) lies inside densification (refines at 3, 6, 9; until 11) and inside the
+# joint phase (from 6), with two views per batch
+RESUME = {"schedule": {"iterations": 15, "feature_start": 6, "log_every": 3, "ckpt_every": 4, "batch_size": 2},
+          "densify": {"refine_stop_iter": 11, "refine_start_iter": 2, "refine_every": 3, "grow_grad2d": 5e-3,
+                      "reset_every": 10},
+          "appearance": {"sh_degree": 1, "sh_degree_interval": 5}, "field": {"pe_freqs": 3, "width": 16}}
+
+
+def cfg(**groups: dict) -> Stage1Config:
+    return stage1_cfg(RESUME, **groups)
 
 
 def assert_same(a, b):
@@ -44,7 +46,7 @@ def test_same_seed_identical_other_seed_differs():
     b = train_stage1(data, cfg(), CPU, backend="torch")
     assert_same(a, b)
     np.testing.assert_equal(a.curves, b.curves)
-    c = train_stage1(data, cfg(seed=1), CPU, backend="torch")
+    c = train_stage1(data, cfg(), CPU, backend="torch", seed=1)
     assert not np.array_equal(a.gaussians["scales"], c.gaussians["scales"]) or \
         len(a.gaussians["scales"]) != len(c.gaussians["scales"])
 
@@ -57,7 +59,8 @@ def test_resume_continues_bitwise(tmp_path, capsys):
     assert part.work_done == 9 and (tmp_path / CKPT_NAME).exists()
     assert not list(tmp_path.glob("*.tmp"))
     # a different checkpoint cadence is still the same run
-    rest = train_stage1(data, cfg(ckpt_every=5, eval_every=0), CPU, ckpt_dir=tmp_path, backend="torch")
+    rest = train_stage1(data, cfg(schedule={"ckpt_every": 5, "eval_every": 0}), CPU, ckpt_dir=tmp_path,
+                        backend="torch")
     assert "resuming" in capsys.readouterr().err
     assert rest.work_done == 6 and rest.iterations_done == 15
     assert len({c["n_gaussians"] for c in full.curves}) > 1  # densification did change N across the resume
@@ -72,14 +75,19 @@ def test_resume_continues_bitwise(tmp_path, capsys):
 
 def test_checkpoint_of_other_settings_or_data_is_not_resumed(tmp_path, capsys):
     data = scene()
-    train_stage1(data, cfg(iterations=10, feature_start=5), CPU, ckpt_dir=tmp_path, backend="torch", stop_at=6)
-    r = train_stage1(data, cfg(iterations=10, feature_start=5, lambda_ld=0.1), CPU, ckpt_dir=tmp_path,
+    short = {"iterations": 10, "feature_start": 5}
+    train_stage1(data, cfg(schedule=short), CPU, ckpt_dir=tmp_path, backend="torch", stop_at=6)
+    r = train_stage1(data, cfg(schedule=short, field={"lambda_ld": 0.1}), CPU, ckpt_dir=tmp_path,
                      backend="torch", stop_at=2)
-    assert "training from scratch" in capsys.readouterr().err and r.work_done == 2
+    assert "other settings or data; starting fresh" in capsys.readouterr().err and r.work_done == 2
     other = dataclasses.replace(data, images=np.ascontiguousarray(data.images[..., ::-1]))
-    r = train_stage1(other, cfg(iterations=10, feature_start=5, lambda_ld=0.1), CPU, ckpt_dir=tmp_path,
-                     backend="torch")
-    assert r.work_done == 10
+    r = train_stage1(other, cfg(schedule=short, field={"lambda_ld": 0.1}), CPU, ckpt_dir=tmp_path,
+                     backend="torch", stop_at=6)
+    assert r.work_done == 6 and "other settings or data" in capsys.readouterr().err
+    # nor one of another seed
+    r = train_stage1(other, cfg(schedule=short, field={"lambda_ld": 0.1}), CPU, ckpt_dir=tmp_path,
+                     backend="torch", seed=1)
+    assert r.work_done == 10 and "other settings or data" in capsys.readouterr().err
     # the checkpoint loads with weights_only=True (no pickled objects)
     ck = torch.load(tmp_path / CKPT_NAME, map_location="cpu", weights_only=True)
     assert ck["step"] == 10

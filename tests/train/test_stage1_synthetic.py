@@ -12,15 +12,18 @@ import pytest
 import torch
 
 from pipeline.train.stage1 import Stage1Config, train_stage1
-from tests.train import make_scene, one_thread  # noqa: F401 (fixture)
+from tests.train import make_scene, one_thread, stage1_cfg  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def synth_cfg(iterations: int) -> Stage1Config:
-    return Stage1Config(iterations=iterations, feature_start=iterations // 2, densify_until=iterations // 2,
-                        refine_start=50, refine_every=25, reset_every=10_000, sh_degree=1, sh_degree_interval=100,
-                        pe_freqs=6, field_width=64, log_every=30, eval_every=100, ckpt_every=0, seed=0)
+def synth_cfg(iterations: int, **groups: dict) -> Stage1Config:
+    return stage1_cfg({
+        "schedule": {"iterations": iterations, "feature_start": iterations // 2, "log_every": 30, "eval_every": 100,
+                     "ckpt_every": 0},
+        "densify": {"refine_stop_iter": iterations // 2, "refine_start_iter": 50, "refine_every": 25,
+                    "reset_every": 10_000},
+        "appearance": {"sh_degree": 1, "sh_degree_interval": 100}, "field": {"pe_freqs": 6, "width": 64}}, **groups)
 
 
 def test_synthetic_scene_trains_to_threshold():

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from pipeline.core.errors import InputError, ParamError, TrainingError
+from pipeline.core.params import from_dict
 from pipeline.models.attention import random_codebook
 from pipeline.train.stage2 import PixelPoolBuilder, Stage2Config, Stage2Data, Stage2Level, train_stage2
 
@@ -72,7 +73,7 @@ def test_random_init_differs_from_kmeans_init():
     km = train_stage2(data, cfg).levels[0].state.arrays["codebook"]
     rnd = train_stage2(data, replace(cfg, codebook_init="random")).levels[0].state.arrays["codebook"]
     np.testing.assert_allclose(km, data.codebook, atol=1e-6)
-    np.testing.assert_allclose(rnd, random_codebook(8, 64, seed=cfg.seed), atol=1e-6)   # level 0 seed
+    np.testing.assert_allclose(rnd, random_codebook(8, 64, seed=0), atol=1e-6)   # level 0 seed (train_stage2's)
     assert rnd.shape == km.shape and not np.allclose(rnd, km, atol=0.1)
     # and it trains to a different codebook
     full = replace(CFG, iterations=100)
@@ -102,7 +103,11 @@ def test_resume_is_exact(tmp_path, capsys):
     assert np.array_equal(straight.curves.loss, resumed.curves.loss)
     again = train_stage2(data, cfg, ckpt_dir=tmp_path).levels[0]
     assert again.work_done == 0 and np.array_equal(again.state.arrays["codebook"], straight.state.arrays["codebook"])
-    # other settings: the checkpoint is not used
+    # another seed, or other settings: the checkpoint is not used
+    capsys.readouterr()
+    seeded = train_stage2(data, cfg, ckpt_dir=tmp_path, seed=1).levels[0]
+    assert seeded.work_done == 100 and "other settings or data; starting fresh" in capsys.readouterr().err
+    assert not np.array_equal(seeded.state.arrays["codebook"], straight.state.arrays["codebook"])
     other = train_stage2(data, replace(cfg, lambda_entropy=0.01), ckpt_dir=tmp_path).levels[0]
     assert other.work_done == 100
     assert not list(tmp_path.glob("*.tmp"))
@@ -127,9 +132,15 @@ def test_config_and_data_validation():
         Stage2Config(lambda_entropy=-1.0).validate()
     with pytest.raises(ParamError, match="ckpt_every"):
         Stage2Config(log_every=30, ckpt_every=100).validate()
-    with pytest.raises(ParamError, match="codebook_init"):
-        Stage2Config(codebook_init="kmedoids").validate()  # type: ignore[arg-type]
     data, _, _ = _synthetic(seed=7)
+    # types are the loader's (pipeline.core.params), also for a config built in Python
+    with pytest.raises(ParamError, match=r"stage2\.codebook_init: expected one of 'kmeans', 'random'"):
+        train_stage2(data, Stage2Config(codebook_init="kmedoids"))  # type: ignore[arg-type]
+    with pytest.raises(ParamError, match=r"stage2\.cuda_graph: expected true/false"):
+        train_stage2(data, Stage2Config(cuda_graph=1))  # type: ignore[arg-type]
+    # the seed is base.seed (train_stage2's argument): a `stage2.seed` key would do nothing, so it is refused
+    with pytest.raises(ParamError, match=r"stage2\.seed: unknown parameter"):
+        from_dict(Stage2Config, {"seed": 3}, "stage2")
     lv = data.levels[0]
     bad = Stage2Data((Stage2Level("s", lv.ld, lv.row + 10**6),), data.features, data.codebook)
     with pytest.raises(InputError, match="row out of range"):

@@ -66,7 +66,6 @@ class SamSettings:
     nms_iou: float = 0.8
     nms_score: float = 0.7
     nms_inner: float = 0.5
-    levels: tuple[str, ...] = LEVELS
 
     def __post_init__(self) -> None:
         if self.model_type not in SAM_CHECKPOINTS:
@@ -77,9 +76,6 @@ class SamSettings:
         for name in ("crop_n_layers", "min_mask_region_area"):
             if int(getattr(self, name)) < 0:
                 raise ParamError(f"SamSettings.{name}: must be >= 0, got {getattr(self, name)}")
-        bad = [lv for lv in self.levels if lv not in LEVELS]
-        if bad or not self.levels or len(set(self.levels)) != len(self.levels):
-            raise ParamError(f"SamSettings.levels: {list(self.levels)} must be distinct names from {list(LEVELS)}")
 
 
 @dataclass(frozen=True)
@@ -171,11 +167,15 @@ class _Pool:
 
 
 class SamSegmenter:
-    """Segmenter protocol: LangSplat multi-level masks of one RGB view."""
+    """Segmenter protocol: LangSplat multi-level masks of one RGB view, for `levels` (segment.levels)."""
 
-    def __init__(self, settings: SamSettings, sam: Sam | None = None, device: str | torch.device | None = None):
+    def __init__(self, settings: SamSettings, sam: Sam | None = None, device: str | torch.device | None = None,
+                 levels: tuple[str, ...] = LEVELS):
+        bad = [lv for lv in levels if lv not in LEVELS]
+        if bad or not levels or len(set(levels)) != len(levels):
+            raise ParamError(f"SamSegmenter levels: {list(levels)} must be distinct names from {list(LEVELS)}")
         self.settings = settings
-        self.levels = tuple(settings.levels)
+        self.levels = tuple(levels)
         self.device = resolve_device(device)
         if sam is None:
             sam = load_sam(settings.model_type, settings.checkpoint, self.device)
