@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.core.context import StageContext
+from pipeline.core.errors import InputError
 from pipeline.core.progress import log
 from pipeline.core.schemas import QUERY, STAGE1, VIEWS
 from pipeline.core.store import StoreWriter, open_store
@@ -33,6 +34,10 @@ def run(ctx: StageContext) -> None:
     embed = ctx.get("embed", EmbedConfig)
     device = ctx.device
     views = open_store(ctx.paths.store("views"), VIEWS)
+    s1 = open_store(ctx.paths.store("stage1"), STAGE1)
+    frozen = s1.attrs["params"]["stage1"].get("appearance", {}).get("frozen_points")  # Gaussian i = point i
+    if not isinstance(frozen, bool):  # a store of the flat stage1 params (before the groups)
+        raise InputError(f"{s1.path}: its params lack stage1.appearance.frozen_points (an older layout); rerun stage1")
     model = load_stage1(ctx.paths.store("stage1"), device)
     levels, decoders, _ = load_decoders(ctx.paths.store("stage2"), device)
     text = make_text_encoder(embed, ctx.base.seed, device)
@@ -56,8 +61,6 @@ def run(ctx: StageContext) -> None:
         else:
             objs = read_objects(ctx.paths.scene_dir)
             lists = [scene_classes(sorted(objs.items()))]
-    stage1 = open_store(ctx.paths.store("stage1"), STAGE1).attrs["params"]["stage1"]
-    frozen = bool(stage1["appearance"]["frozen_points"])
     results = [classify_points(model, decoders, levels, text, cl, views["points_xyz"], cfg, frozen, device)
                for cl in lists]
     preds = [p for p, _ in results]
