@@ -7,7 +7,7 @@ reads and what the pre-flight checks for it; a new backend is one entry there (a
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,7 @@ class SegmentBackend:
 def _sam_make(cfg: SegmentConfig, scene_dir: Path, device) -> Segmenter:
     from pipeline.preprocess.encoders.sam import SamSegmenter
 
-    return SamSegmenter(replace(cfg.sam, levels=cfg.levels), device=device)
+    return SamSegmenter(cfg.sam, device=device, levels=cfg.levels)
 
 
 def _sam_check(cfg: SegmentConfig, scene_dir: Path, names: list[str] | None) -> str:
