@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shlex
@@ -10,6 +11,7 @@ import shlex
 import numpy as np
 from PIL import Image
 
+from pipeline.core.params import study
 from pipeline.metrics.study import VARIANTS, markdown_table, queue_commands, rows_from_exp_show, write_report
 
 
@@ -114,3 +116,42 @@ def test_command_line_mistakes_are_one_line_and_exit_2(opengaff):
         f"opengaff: error: --only: unknown variant 'nope' (known: {', '.join(v.name for v in VARIANTS)})"]
     code, _, err = opengaff("study", "queue", "--bogus")
     assert code == 2 and err.splitlines() == ["opengaff study queue: error: No such option: --bogus"]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Inner:  # a config group with a switch, for the variants test
+    switch: bool = dataclasses.field(default=True, metadata=study(("wo-switch", "w/o switch", False)))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Outer:
+    rate: float = dataclasses.field(default=1.0, metadata=study(("r0", "rate 0", 0.0), ("r2", "rate 2", 2.0)))
+    inner: _Inner = dataclasses.field(default_factory=_Inner)
+
+
+def test_variants_come_from_the_configs_fields_and_name_real_settings():
+    """A switch declared with `study(...)` metadata is a variant (nested groups included); every variant's path is a
+    setting the params loader accepts with that value."""
+    from pipeline.core.params import from_dict, to_dict
+    from pipeline.metrics.study import variants_of
+    from pipeline.train.stage1_config import Stage1Config
+    from pipeline.train.stage2 import Stage2Config
+
+    assert [(v.name, dict(v.overrides)) for v in variants_of(_Outer, "ns")] == [
+        ("r0", {"ns.rate": 0.0}), ("r2", {"ns.rate": 2.0}), ("wo-switch", {"ns.inner.switch": False})]
+    configs = {"stage1": Stage1Config, "stage2": Stage2Config}
+    assert VARIANTS[0].name == "full" and not VARIANTS[0].overrides
+    assert len({v.name for v in VARIANTS}) == len(VARIANTS) == 8  # the paper's seven rows + the full method
+    for v in VARIANTS[1:]:
+        (path, value), = v.overrides.items()
+        ns, *keys = path.split(".")
+        d = to_dict(configs[ns]())
+        node = d
+        for k in keys[:-1]:
+            node = node[k]
+        assert keys[-1] in node and node[keys[-1]] != value, v  # a real key, and not its default
+        node[keys[-1]] = value
+        got = from_dict(configs[ns], d, ns)
+        for k in keys:
+            got = getattr(got, k)
+        assert got == value, v

@@ -65,6 +65,13 @@ def choices(registry: Mapping[str, Any]) -> Any:
     return Literal[names]
 
 
+def study(*variants: tuple[str, str, Any]) -> dict:
+    """`dataclasses.field(metadata=...)` for a setting the paper ablates: one (DVC experiment name, label, value)
+    per variant. `opengaff study` queues an experiment per variant it finds on the configs (the field's default is
+    the full method), so a new ablation switch is its field and the code it switches, nothing else."""
+    return {"study": tuple(variants)}
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 

@@ -22,11 +22,13 @@ Library part (no params.yaml): VARIANTS, queue_commands(), rows_from_exp_show(),
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shlex
 import subprocess
 import sys
+import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,17 +45,28 @@ class Variant:
     overrides: Mapping[str, object]  # "<namespace>.<key path>" -> value, applied to profiles.<profile>.<namespace>
 
 
-# The full method first; λ_entropy = 0.001 is the default, i.e. the full method row.
-VARIANTS: tuple[Variant, ...] = (
-    Variant("full", "Full method (λ_entropy 0.001)", {}),
-    Variant("wo-ld", "w/o LD supervision (contrastive)", {"stage1.ablation.ld_supervision": "contrastive"}),
-    Variant("wo-codebook", "w/o structured codebook (random init)", {"stage2.codebook_init": "random"}),
-    Variant("wo-gff", "w/o Gaussian Feature Field", {"stage1.ablation.feature_source": "per_gaussian"}),
-    Variant("wo-attention", "w/o attention (3-layer MLP)", {"stage2.decoder": "mlp"}),
-    Variant("wo-sem-opacity", "w/o semantic opacity", {"stage1.ablation.semantic_opacity": False}),
-    Variant("entropy-0", "λ_entropy = 0", {"stage2.lambda_entropy": 0.0}),
-    Variant("entropy-0p01", "λ_entropy = 0.01", {"stage2.lambda_entropy": 0.01}),
-)
+def variants_of(cls: type, path: str) -> list[Variant]:
+    """The variants declared on a config's fields (`pipeline.core.params.study` metadata), nested groups included,
+    in field order; `path` is the params namespace of `cls` (e.g. "stage1")."""
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        for name, label, value in f.metadata.get("study", ()):
+            out.append(Variant(name, label, {f"{path}.{f.name}": value}))
+        if dataclasses.is_dataclass(hints[f.name]):
+            out += variants_of(hints[f.name], f"{path}.{f.name}")
+    return out
+
+
+def _variants() -> tuple[Variant, ...]:
+    from pipeline.train.stage1_config import Stage1Config
+    from pipeline.train.stage2 import Stage2Config
+
+    return (Variant("full", "Full method (λ_entropy 0.001)", {}),  # λ_entropy = 0.001 is the default
+            *variants_of(Stage1Config, "stage1"), *variants_of(Stage2Config, "stage2"))
+
+
+VARIANTS: tuple[Variant, ...] = _variants()
 
 
 def _yaml_value(v: object) -> str:

@@ -11,7 +11,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from pipeline.core.errors import InputError, ParamError
-from pipeline.core.params import check
+from pipeline.core.params import check, study
 
 Level = Literal["default", "s", "m", "l"]
 KNOWN_LEVELS: tuple[str, ...] = get_args(Level)
@@ -172,14 +172,16 @@ class AblationConfig:
 
     # "contrastive" (w/o LD supervision): supervised-contrastive loss over SAM mask ids on the rendered LD map
     # instead of L_LD against the PCA codes (pipeline.train.losses.mask_contrastive_loss), weighted by lambda_ld
-    ld_supervision: Literal["ld", "contrastive"] = "ld"
+    ld_supervision: Literal["ld", "contrastive"] = field(
+        default="ld", metadata=study(("wo-ld", "w/o LD supervision (contrastive)", "contrastive")))
     contrastive_temperature: float = 0.1
     contrastive_pixels: int = 4096  # pixels sampled per step (uniformly, with replacement; unmasked ones dropped)
     # "per_gaussian" (w/o Gaussian Feature Field): an independent learnable LD feature per Gaussian
-    feature_source: Literal["field", "per_gaussian"] = "field"
+    feature_source: Literal["field", "per_gaussian"] = field(
+        default="field", metadata=study(("wo-gff", "w/o Gaussian Feature Field", "per_gaussian")))
     ld_features_lr: float = 2.5e-3  # Adam lr of the per-Gaussian LD features (LangSplat's language-feature lr)
     # False (w/o semantic opacity): LD features rasterized with the appearance opacity; no alpha^s is learned
-    semantic_opacity: bool = True
+    semantic_opacity: bool = field(default=True, metadata=study(("wo-sem-opacity", "w/o semantic opacity", False)))
 
     def validate(self) -> None:
         _positive(self, "contrastive_temperature", "ld_features_lr")

@@ -23,7 +23,7 @@ import hashlib
 import json
 import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from pipeline.core.errors import InputError, ParamError, TrainingError
-from pipeline.core.params import check
+from pipeline.core.params import check, study
 from pipeline.core.progress import Progress, log
 from pipeline.models.attention import (
     DECODERS,
@@ -59,10 +59,15 @@ class Stage2Config:
     d_h: int = 128
     lr: float = 1.0e-3                # Adam lr of Q/K (or of the MLP decoder)
     lr_codebook: float = 1.0e-3       # Adam lr of the codebook S
-    lambda_entropy: float = 0.001
-    codebook_init: Literal["kmeans", "random"] = "kmeans"   # random: seeded unit-Gaussian rows, same size
+    lambda_entropy: float = field(default=0.001, metadata=study(("entropy-0", "λ_entropy = 0", 0.0),
+                                                                 ("entropy-0p01", "λ_entropy = 0.01", 0.01)))
+    # random: seeded unit-Gaussian rows, same size
+    codebook_init: Literal["kmeans", "random"] = field(
+        default="kmeans", metadata=study(("wo-codebook", "w/o structured codebook (random init)", "random")))
     attention_init: Literal["centroids", "random"] = "centroids"  # Q/K start as nearest-centroid (see _centers)
-    decoder: DecoderName = "attention"                      # mlp: the "w/o attention" ablation (DECODERS)
+    # mlp: the "w/o attention" ablation (DECODERS)
+    decoder: DecoderName = field(default="attention", metadata=study(("wo-attention", "w/o attention (3-layer MLP)",
+                                                                       "mlp")))
     mlp_hidden: int = 256
     pool_per_view: int = 65536        # masked pixels kept per view in the training pool (PixelPoolBuilder)
     usage_pixels: int = 262144        # pool pixels scored at the end for the usage histogram / final cos
