@@ -129,15 +129,17 @@ def test_deps_are_exactly_own_module_and_library_imports(modname, mod):
     assert own in deps
     used = _closure(ROOT / own) - INFRA
     uncovered = sorted(u for u in used if not any(u == d or u.startswith(d.rstrip("/") + "/") for d in deps))
-    assert uncovered == [], f"{mod.NAME}: library modules imported but not declared as deps: {uncovered}"
+    assert uncovered == [], (f"{mod.NAME}: library modules imported but not declared as deps: {uncovered} "
+                             "(python -m tests.test_dvc_graph --write adds them)")
     declared = [d for d in deps if d.startswith("pipeline")]
     extra = []
     for d in declared:
         p = ROOT / d
         named = {str(q.relative_to(ROOT)) for q in p.rglob("*.py") if not _docstring_only(q)} if p.is_dir() else {d}
         extra += sorted(named - used)
-    assert extra == [], f"{mod.NAME}: deps name library files the stage never imports: {extra}"
-    assert sorted(declared) == sorted(library_deps(used)), f"{mod.NAME}: write its deps as {library_deps(used)}"
+    assert extra == [], (f"{mod.NAME}: deps name library files the stage never imports: {extra} "
+                         "(python -m tests.test_dvc_graph --write rewrites them)")
+    assert sorted(declared) == sorted(library_deps(used)), f"{mod.NAME}: write its deps as {library_deps(used)} (python -m tests.test_dvc_graph --write does)"
 
 
 def test_closure_follows_packages_and_stops_at_what_is_imported(tmp_path):
@@ -174,3 +176,54 @@ def test_outs_are_the_paths_the_code_writes():
     metrics = [list(m)[0] for m in stages["metrics"]["do"]["metrics"]]
     assert str(p.metrics()) in metrics
     assert str(p.metrics("stage1")) in [list(m)[0] for m in stages["stage1"]["do"]["metrics"]]
+
+
+def write_deps(path: Path = ROOT / "dvc.yaml") -> list[str]:
+    """Rewrite every stage's library deps in dvc.yaml as its import closure (`library_deps`), keeping its data deps,
+    its own module and every comment; -> the stages whose deps changed. For after adding or removing an import."""
+    lines, out, changed, stage = path.read_text().split("\n"), [], [], None
+    i = 0
+    while i < len(lines):
+        ln = lines[i]
+        if ln.startswith("  ") and not ln.startswith("   ") and ln.rstrip().endswith(":"):
+            stage = ln.strip()[:-1]
+        if ln.strip() != "deps:" or stage is None:
+            out.append(ln)
+            i += 1
+            continue
+        out.append(ln)
+        i += 1
+        items = []
+        while i < len(lines) and lines[i].strip().startswith("- "):
+            items.append(lines[i])
+            i += 1
+        indent = items[0][: len(items[0]) - len(items[0].lstrip())]
+        own = next(x.strip()[2:] for x in items if x.strip()[2:].startswith("stages/"))
+        keep = [x for x in items if not x.strip()[2:].startswith("pipeline")]
+        new = keep + [f"{indent}- {d}" for d in library_deps(_closure(ROOT / own) - INFRA)]
+        changed += [stage] if new != items else []
+        out += new
+    path.write_text("\n".join(out))
+    return changed
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python -m tests.test_dvc_graph --write   (rewrites dvc.yaml's library deps)")
+    print("deps rewritten:", ", ".join(write_deps()) or "none")
+
+
+def test_write_deps_restores_a_stage_whose_deps_went_stale(tmp_path):
+    """The fixer the failing test points to: a dropped and a stray library dep are put right, nothing else moves."""
+    text = (ROOT / "dvc.yaml").read_text()
+    broken = text.replace("        - pipeline/preprocess/pca.py\n", "", 1)  # the pca stage's module
+    broken = broken.replace("        - stages/synth.py\n", "        - stages/synth.py\n        - pipeline/train/losses.py\n", 1)
+    assert broken != text
+    f = tmp_path / "dvc.yaml"
+    f.write_text(broken)
+    changed = write_deps(f)
+    assert f.read_text() == text  # byte for byte: comments, data deps and order kept
+    assert "synth" in changed and any(s.startswith("pca") or s == "pca" for s in changed)
+    assert write_deps(f) == []  # a second pass changes nothing
