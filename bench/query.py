@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
     W, H = (int(v) for v in (args.size or ("48x36" if smoke else "988x731")).split("x"))
     pool_views, per_view = (4, 512) if smoke else (200, 65536)
     rows = 240 if smoke else 24_000
-    s2 = Stage2Config(iterations=args.stage2_iterations or (20 if smoke else 10_000), seed=args.seed,
+    s2 = Stage2Config(iterations=args.stage2_iterations or (20 if smoke else 10_000),
                       log_every=10 if smoke else 100, ckpt_every=10 if smoke else 1000)
     if smoke:
         s2 = replace(s2, n_pixels=256, usage_pixels=1024)
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
     # ---- stage 2
     data = stage2_pool(pool_views * per_view, rows, args.seed)
     with peak_memory(dev) as mem, wall(dev) as w:
-        train_stage2(data, s2, dev)
+        train_stage2(data, s2, dev, seed=args.seed)
     rep.add("stage2_wall_s", f"stage 2 ({len(LEVELS)} levels x {s2.iterations} it)", w["s"], "s", "<= 60 s")
     rep.add("stage2_ms_per_it", "stage 2 per iteration", w["s"] * 1e3 / (len(LEVELS) * s2.iterations), "ms")
     rep.add("stage2_peak_gb", "stage 2 peak GPU memory", mem["gb"], "GB", "<= 8 GB")
@@ -104,13 +104,13 @@ def main(argv: list[str] | None = None) -> dict:
         one = Stage2Data(data.levels[:1], data.features, data.codebook)
         eager = replace(s2, iterations=max(100, s2.iterations // 10), cuda_graph=False)
         with wall(dev) as w:
-            train_stage2(one, eager, dev)
+            train_stage2(one, eager, dev, seed=args.seed)
         rep.add("stage2_eager_ms_per_it", "stage 2 per iteration, eager (cuda_graph: false)",
                 w["s"] * 1e3 / eager.iterations, "ms")
         prof_cfg = replace(s2, iterations=60, log_every=10, ckpt_every=10)
         for key, graph in (("graph", True), ("eager", False)):  # where an iteration's GPU time goes
             rep.config[f"stage2_profile_{key}"] = profile_fn(
-                lambda: train_stage2(one, replace(prof_cfg, cuda_graph=graph), dev), dev, steps=1)
+                lambda: train_stage2(one, replace(prof_cfg, cuda_graph=graph), dev, seed=args.seed), dev, steps=1)
             print(profile_table(f"profile, stage 2, 60 iterations of one level ({key})",
                                 rep.config[f"stage2_profile_{key}"]), end="\n\n")
     del data

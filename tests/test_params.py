@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from pipeline.core.errors import ParamError
-from pipeline.core.params import ParamsFile, check, choices, from_dict
+from pipeline.core.params import ParamsFile, check, choice_names, choices, from_dict
 
 
 @dataclass(frozen=True)
@@ -156,14 +156,16 @@ class _Chosen:
     kind: _KIND = "a"  # type: ignore[valid-type]
 
 
-def test_choices_is_the_literal_of_a_registry_and_stays_strict():
-    from typing import get_args
-
+def test_choices_are_a_registrys_names_and_stay_strict():
     assert from_dict(_Chosen, {"kind": "b"}, "p: ns").kind == "b"
     with pytest.raises(ParamError) as e:
         from_dict(_Chosen, {"kind": "c"}, "p: ns")
     assert str(e.value) == "p: ns.kind: expected one of 'a', 'b', got 'c'"
-    assert get_args(choices({"x": None})) == ("x",)
+    reg = {"x": None}
+    tp = choices(reg)
+    assert choice_names(tp) == ("x",)
+    reg["y"] = None  # an entry added later is accepted: the names are read at each check
+    assert choice_names(tp) == ("x", "y")
     with pytest.raises(TypeError):
         choices({})
 
@@ -185,7 +187,7 @@ def test_registry_choices_are_the_registry_keys(cls, key, registry):
         return getattr(importlib.import_module(mod), name)
 
     c, reg = get(cls), get(registry)
-    assert typing.get_args(typing.get_type_hints(c)[key]) == tuple(reg)
+    assert choice_names(typing.get_type_hints(c, include_extras=True)[key]) == tuple(reg)
     with pytest.raises(ParamError) as e:
         from_dict(c, {key: "nope"}, f"params.yaml: {key}space")
     want = ", ".join(map(repr, reg))

@@ -54,15 +54,28 @@ class BaseParams:
             raise ParamError(f"base.device: expected auto, cpu, cuda or cuda:N, got {self.device!r}")
 
 
+@dataclass(frozen=True)
+class _Registry:
+    """The annotation mark of a setting that names a registry entry: checked against the registry as it is now."""
+
+    entries: Mapping[str, Any]
+
+
 def choices(registry: Mapping[str, Any]) -> Any:
-    """The Literal of a registry's names, as the annotation of the config field that picks an entry.
+    """The annotation of a config field that picks a registry entry: a string that must be one of its names.
 
     Why: the names live in one place (the registry), so a new entry is a valid setting without editing a Literal
-    elsewhere, and `from_dict` still refuses any other name in one line naming the key and the choices."""
+    elsewhere (also one added at run time, e.g. by a test), and `from_dict` still refuses any other name in one
+    line naming the key and the choices."""
     names = tuple(registry)
     if not names or not all(isinstance(n, str) for n in names):
         raise TypeError(f"a registry needs string names, got {names!r}")  # a bug in a registry
-    return Literal[names]
+    return typing.Annotated[str, _Registry(registry)]
+
+
+def choice_names(tp: Any) -> tuple[str, ...]:
+    """The names a `choices(...)` annotation accepts now."""
+    return tuple(next(m.entries for m in get_args(tp)[1:] if isinstance(m, _Registry)))
 
 
 def study(*variants: tuple[str, str, Any]) -> dict:
@@ -95,6 +108,9 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
                 errors.append(str(e))
         raise ParamError(errors[0] if len(errors) == 1 else f"{where}: {value!r} matches none of "
                          f"{', '.join(_type_name(a) for a in args)}")
+    if origin is typing.Annotated and any(isinstance(m, _Registry) for m in get_args(tp)[1:]):
+        tp = Literal[choice_names(tp)]  # the registry's names as they are at this call
+        origin = Literal
     if origin is Literal:
         choices = get_args(tp)
         if value not in choices or isinstance(value, bool) != any(isinstance(c, bool) for c in choices):
@@ -145,7 +161,7 @@ def from_dict(cls: type[T], data: Any, where: str) -> T:
         data = {}
     if not isinstance(data, dict):
         raise ParamError(f"{where}: expected a mapping of settings, got {data!r}")
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     known = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
     unknown = sorted(set(map(str, data)) - set(known))
     if unknown:

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pipeline.core.errors import InputError, ParamError, TrainingError
-from pipeline.core.params import from_dict
+from pipeline.core.params import check, from_dict
 from pipeline.models.attention import random_codebook
 from pipeline.train.stage2 import PixelPoolBuilder, Stage2Config, Stage2Data, Stage2Level, train_stage2
 
@@ -101,7 +101,7 @@ def test_a_new_decoder_trains_through_its_registry_entry(monkeypatch):
     assert lv.state.kind == "linear" and sorted(lv.state.arrays) == ["lin.bias", "lin.weight"]
     assert lv.final_entropy == 0.0 and lv.final_cos > 0.5 and lv.curves.cos[-1] > lv.curves.cos[0]
     with pytest.raises(ParamError, match="decoder: expected one of 'attention', 'mlp', 'linear', got 'nope'"):
-        replace(CFG, decoder="nope").validate()
+        check(replace(CFG, decoder="nope"), "stage2")  # the loader's check, as train_stage2 runs it
 
 
 def test_resume_is_exact(tmp_path, capsys):
