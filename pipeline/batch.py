@@ -22,7 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.core.errors import InputError, OpenGaffError, ParamError
+from pipeline.core.errors import OpenGaffError, ParamError
 
 TAIL_LINES = 25  # lines of a failed scene's log shown in the report
 _RAN = re.compile(r"^Running stage '([^']+)'")

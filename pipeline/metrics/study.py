@@ -185,13 +185,14 @@ def bar_picture(rows: Sequence[Row], scene: str) -> np.ndarray:
 
 def write_report(exp_show: list, scene: str, out_dir: Path) -> tuple[Path, Path]:
     """data/study/ablations.md + ablations.png from a parsed `dvc exp show --json`."""
+    from pipeline.core.atomic import write_text
     from pipeline.core.viz import save_png
 
     rows = rows_from_exp_show(exp_show, scene)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     md = out_dir / "ablations.md"
-    md.write_text(markdown_table(rows, scene) + "\n![ablations](ablations.png)\n")
+    write_text(md, markdown_table(rows, scene) + "\n![ablations](ablations.png)\n")  # never half-written
     png = save_png(out_dir / "ablations.png", bar_picture(rows, scene))
     return md, Path(png)
 
