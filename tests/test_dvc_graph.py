@@ -225,5 +225,5 @@ def test_write_deps_restores_a_stage_whose_deps_went_stale(tmp_path):
     f.write_text(broken)
     changed = write_deps(f)
     assert f.read_text() == text  # byte for byte: comments, data deps and order kept
-    assert "synth" in changed and any(s.startswith("pca") or s == "pca" for s in changed)
+    assert changed == ["synth", "pca"]  # exactly the two stages that were broken
     assert write_deps(f) == []  # a second pass changes nothing
